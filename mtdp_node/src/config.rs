@@ -1,0 +1,114 @@
+//! The policy configuration: one structure that selects the network, the noise schedule, the
+//! default sampler, the horizons and the observation layout.
+//!
+//! It is stored verbatim (JSON) in every checkpoint's metadata, so a checkpoint describes itself.
+
+use serde::{Deserialize, Serialize};
+
+use crate::diffusion::{SamplerSpec, ScheduleConfig};
+use crate::model::ModelConfig;
+use crate::vision::VisionConfig;
+use crate::{Error, Result};
+
+/// One camera of the observation.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct CameraSpec {
+    /// The observation key (e.g. `image`, `agentview_image`); also the checkpoint's name for it.
+    pub name: String,
+    /// Height and width the network expects *before* cropping (images are resized to this).
+    pub height: usize,
+    pub width: usize,
+    /// Crop size (random crop in training, center crop in evaluation). `None`: no crop.
+    #[serde(default)]
+    pub crop: Option<(usize, usize)>,
+}
+
+/// One low-dimensional observation vector (e.g. `agent_pos`, `robot0_eef_pos`).
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct LowDimSpec {
+    pub name: String,
+    pub dim: usize,
+}
+
+/// What one observation step holds.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq, Default)]
+pub struct ObsSpec {
+    #[serde(default)]
+    pub cameras: Vec<CameraSpec>,
+    #[serde(default)]
+    pub low_dim: Vec<LowDimSpec>,
+    /// The image encoder (required when `cameras` is not empty).
+    #[serde(default)]
+    pub vision: Option<VisionConfig>,
+}
+
+impl ObsSpec {
+    /// Sum of the low-dim vector sizes.
+    pub fn low_dim_total(&self) -> usize {
+        self.low_dim.iter().map(|l| l.dim).sum()
+    }
+    /// Size of one observation step's feature vector as the network sees it.
+    pub fn feature_dim(&self) -> usize {
+        let cams = match &self.vision {
+            Some(v) if !self.cameras.is_empty() => self.cameras.len() * v.feature_dim(),
+            _ => 0,
+        };
+        cams + self.low_dim_total()
+    }
+    /// Whether any camera is part of the observation.
+    pub fn has_images(&self) -> bool {
+        !self.cameras.is_empty()
+    }
+}
+
+/// Everything needed to rebuild a policy (apart from its weights and normalizer statistics).
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct PolicyConfig {
+    /// The noise-prediction network.
+    pub model: ModelConfig,
+    /// The training noise schedule.
+    #[serde(default)]
+    pub schedule: ScheduleConfig,
+    /// The sampler used at inference unless overridden.
+    #[serde(default)]
+    pub sampler: SamplerSpec,
+    /// Predicted trajectory length.
+    pub horizon: usize,
+    /// Observation steps the policy is conditioned on (To).
+    pub n_obs_steps: usize,
+    /// Actions executed per chunk (Ta): steps [To-1, To-1+Ta) of the prediction.
+    pub n_action_steps: usize,
+    pub action_dim: usize,
+    pub obs: ObsSpec,
+    /// Free-form name of the task this policy was trained on (e.g. `pusht_lowdim`).
+    #[serde(default)]
+    pub task: String,
+}
+
+impl PolicyConfig {
+    /// Checks that the parts agree with each other; the error names the field.
+    pub fn validate(&self) -> Result<()> {
+        let fail = |m: String| Err(Error::config(m));
+        if self.horizon == 0 || self.n_obs_steps == 0 || self.n_action_steps == 0 {
+            return fail("horizon, n_obs_steps and n_action_steps must be positive".into());
+        }
+        if self.n_obs_steps - 1 + self.n_action_steps > self.horizon {
+            return fail(format!(
+                "n_obs_steps - 1 + n_action_steps ({}) exceeds horizon ({})",
+                self.n_obs_steps - 1 + self.n_action_steps,
+                self.horizon
+            ));
+        }
+        if self.action_dim == 0 {
+            return fail("action_dim must be positive".into());
+        }
+        if self.obs.has_images() && self.obs.vision.is_none() {
+            return fail("obs.cameras is set but obs.vision (the image encoder) is missing".into());
+        }
+        if self.obs.feature_dim() == 0 {
+            return fail("the observation is empty: give obs.low_dim and/or obs.cameras".into());
+        }
+        self.model.validate(self)?;
+        Ok(())
+    }
+}

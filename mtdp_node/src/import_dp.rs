@@ -1,0 +1,1 @@
+//! import_dp (in progress)

@@ -1,0 +1,26 @@
+//! # mtdp: Modulated Transformer Diffusion Policy, in Rust
+//!
+//! The policy library behind the `mtdp` CLI and the `mtdp_node` ROS 2 node.
+//!
+//! - [`diffusion`]: noise schedules and samplers (DDPM, DDIM, DPM-Solver++ 2M).
+//! - [`nn`]: layers shared by the networks (attention with PyTorch weight names,
+//!   transformer layers, adaLN-Zero modulation, 1-D conv blocks).
+//! - [`model`]: the noise-prediction networks (DP-Transformer, DP-UNet, MTDP, DP-DiT, MUDP).
+//! - [`vision`]: the image encoder (ResNet-18, GroupNorm option, pooling heads, crops).
+//! - [`normalizer`]: diffusion_policy's LinearNormalizer.
+//! - [`policy`]: observation window in, action chunk out; also the training loss.
+//! - [`checkpoint`]: the self-describing safetensors checkpoint.
+//! - [`import_dp`]: reading diffusion_policy `.ckpt` files without executing pickled code.
+
+pub mod checkpoint;
+pub mod config;
+pub mod diffusion;
+pub mod error;
+pub mod import_dp;
+pub mod model;
+pub mod nn;
+pub mod normalizer;
+pub mod policy;
+pub mod vision;
+
+pub use error::{Error, Result};

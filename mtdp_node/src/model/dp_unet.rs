@@ -1,0 +1,437 @@
+//! DP-UNet: diffusion_policy's `ConditionalUnet1D`.
+
+use candle_core::{Module, Tensor};
+use candle_nn::{
+    Conv1d, Conv1dConfig, ConvTranspose1d, ConvTranspose1dConfig, GroupNorm, VarBuilder,
+};
+use serde::{Deserialize, Serialize};
+
+use crate::nn::embedding::SinusoidalPosEmb;
+use crate::nn::{mish, Linear};
+use crate::Result;
+
+/// Arguments of `ConditionalUnet1D.__init__`, same names (plus the number of obs steps that
+/// make up `global_cond_dim`).
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct Config {
+    pub input_dim: usize,
+    /// Per-timestep local condition size (0 = none).
+    #[serde(default)]
+    pub local_cond_dim: usize,
+    /// Flattened observation condition: n_obs_steps * per-step feature size.
+    pub global_cond_dim: usize,
+    pub n_obs_steps: usize,
+    #[serde(default = "d_step")]
+    pub diffusion_step_embed_dim: usize,
+    #[serde(default = "d_down")]
+    pub down_dims: Vec<usize>,
+    #[serde(default = "d_kernel")]
+    pub kernel_size: usize,
+    #[serde(default = "d_groups")]
+    pub n_groups: usize,
+    #[serde(default = "d_true")]
+    pub cond_predict_scale: bool,
+}
+
+fn d_step() -> usize {
+    128
+}
+fn d_down() -> Vec<usize> {
+    vec![512, 1024, 2048]
+}
+fn d_kernel() -> usize {
+    5
+}
+fn d_groups() -> usize {
+    8
+}
+fn d_true() -> bool {
+    true
+}
+
+/// `Conv1d(k, pad k/2) -> GroupNorm -> Mish` (`block.0`, `block.1`).
+#[derive(Clone, Debug)]
+pub(crate) struct Conv1dBlock {
+    conv: Conv1d,
+    norm: GroupNorm,
+}
+
+impl Conv1dBlock {
+    pub(crate) fn new(
+        c_in: usize,
+        c_out: usize,
+        k: usize,
+        groups: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let cfg = Conv1dConfig {
+            padding: k / 2,
+            ..Default::default()
+        };
+        Ok(Self {
+            conv: candle_nn::conv1d(c_in, c_out, k, cfg, vb.pp("block.0"))?,
+            norm: candle_nn::group_norm(groups, c_out, 1e-5, vb.pp("block.1"))?,
+        })
+    }
+
+    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        mish(&self.norm.forward(&self.conv.forward(x)?)?)
+    }
+}
+
+/// diffusion_policy's `ConditionalResidualBlock1D`: two conv blocks with FiLM from the global
+/// condition in between (`scale * x + bias`, or `x + bias`), 1x1 residual conv if channels change.
+#[derive(Clone, Debug)]
+pub(crate) struct CondResBlock {
+    block0: Conv1dBlock,
+    block1: Conv1dBlock,
+    cond_encoder: Linear,
+    residual_conv: Option<Conv1d>,
+    c_out: usize,
+    predict_scale: bool,
+}
+
+impl CondResBlock {
+    pub(crate) fn new(
+        c_in: usize,
+        c_out: usize,
+        cond_dim: usize,
+        k: usize,
+        groups: usize,
+        predict_scale: bool,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let cond_channels = if predict_scale { 2 * c_out } else { c_out };
+        Ok(Self {
+            block0: Conv1dBlock::new(c_in, c_out, k, groups, vb.pp("blocks.0"))?,
+            block1: Conv1dBlock::new(c_out, c_out, k, groups, vb.pp("blocks.1"))?,
+            cond_encoder: Linear::new(cond_dim, cond_channels, vb.pp("cond_encoder.1"))?,
+            residual_conv: if c_in != c_out {
+                Some(candle_nn::conv1d(
+                    c_in,
+                    c_out,
+                    1,
+                    Default::default(),
+                    vb.pp("residual_conv"),
+                )?)
+            } else {
+                None
+            },
+            c_out,
+            predict_scale,
+        })
+    }
+
+    /// `x` (B, C_in, T), `cond` (B, cond_dim) -> (B, C_out, T).
+    pub(crate) fn forward(&self, x: &Tensor, cond: &Tensor) -> Result<Tensor> {
+        let out = self.block0.forward(x)?;
+        let embed = self.cond_encoder.forward(&mish(cond)?)?;
+        let out = if self.predict_scale {
+            let scale = embed.narrow(1, 0, self.c_out)?.unsqueeze(2)?;
+            let bias = embed.narrow(1, self.c_out, self.c_out)?.unsqueeze(2)?;
+            out.broadcast_mul(&scale)?.broadcast_add(&bias)?
+        } else {
+            out.broadcast_add(&embed.unsqueeze(2)?)?
+        };
+        let out = self.block1.forward(&out)?;
+        let res = match &self.residual_conv {
+            Some(c) => c.forward(x)?,
+            None => x.clone(),
+        };
+        Ok((out + res)?)
+    }
+}
+
+/// `Conv1d(dim, dim, 3, stride 2, pad 1)` (`conv`).
+pub(crate) fn downsample(dim: usize, vb: VarBuilder) -> Result<Conv1d> {
+    let cfg = Conv1dConfig {
+        padding: 1,
+        stride: 2,
+        ..Default::default()
+    };
+    Ok(candle_nn::conv1d(dim, dim, 3, cfg, vb.pp("conv"))?)
+}
+
+/// `ConvTranspose1d(dim, dim, 4, stride 2, pad 1)` (`conv`).
+pub(crate) fn upsample(dim: usize, vb: VarBuilder) -> Result<ConvTranspose1d> {
+    let cfg = ConvTranspose1dConfig {
+        padding: 1,
+        stride: 2,
+        ..Default::default()
+    };
+    Ok(candle_nn::conv_transpose1d(
+        dim,
+        dim,
+        4,
+        cfg,
+        vb.pp("conv"),
+    )?)
+}
+
+/// The step encoder: `SinusoidalPosEmb(d) -> Linear(d, 4d) -> Mish -> Linear(4d, d)`
+/// (`diffusion_step_encoder.1`, `.3`).
+#[derive(Clone, Debug)]
+pub(crate) struct StepEncoder {
+    emb: SinusoidalPosEmb,
+    l1: Linear,
+    l2: Linear,
+}
+
+impl StepEncoder {
+    pub(crate) fn new(d: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            emb: SinusoidalPosEmb::new(d, vb.device())?,
+            l1: Linear::new(d, 4 * d, vb.pp("1"))?,
+            l2: Linear::new(4 * d, d, vb.pp("3"))?,
+        })
+    }
+
+    pub(crate) fn forward(&self, t: &Tensor) -> Result<Tensor> {
+        self.l2
+            .forward(&mish(&self.l1.forward(&self.emb.forward(t)?)?)?)
+    }
+}
+
+/// The second block of a down / up stage: a conditional residual block (DP-UNet) or, in MUDP,
+/// a Modulated Attention block over the horizon axis.
+pub(crate) trait StageBlock: Send + Sync {
+    /// `x` (B, C, T), `global` (B, cond_dim), `t` (B,) the timesteps, `obs` (B, To, Dc).
+    fn forward(
+        &self,
+        x: &Tensor,
+        global: &Tensor,
+        t: &Tensor,
+        obs: Option<&Tensor>,
+        train: bool,
+    ) -> Result<Tensor>;
+}
+
+impl StageBlock for CondResBlock {
+    fn forward(
+        &self,
+        x: &Tensor,
+        global: &Tensor,
+        _t: &Tensor,
+        _obs: Option<&Tensor>,
+        _train: bool,
+    ) -> Result<Tensor> {
+        CondResBlock::forward(self, x, global)
+    }
+}
+
+pub(crate) struct DownStage {
+    res: CondResBlock,
+    second: Box<dyn StageBlock>,
+    down: Option<Conv1d>,
+}
+
+pub(crate) struct UpStage {
+    res: CondResBlock,
+    second: Box<dyn StageBlock>,
+    up: Option<ConvTranspose1d>,
+}
+
+/// Builds the block that sits second in a stage, given (channels, cond_dim, its VarBuilder).
+pub(crate) type SecondBlockFn<'a> =
+    dyn Fn(usize, usize, VarBuilder) -> Result<Box<dyn StageBlock>> + 'a;
+
+/// diffusion_policy's `ConditionalUnet1D`. With a custom second-block builder it is MUDP's trunk.
+pub struct ConditionalUnet1D {
+    step_encoder: StepEncoder,
+    local_cond_encoder: Option<(CondResBlock, CondResBlock)>,
+    down: Vec<DownStage>,
+    mid: Vec<CondResBlock>,
+    up: Vec<UpStage>,
+    final_block: Conv1dBlock,
+    final_conv: Conv1d,
+    n_obs_steps: usize,
+    global_cond_dim: usize,
+}
+
+impl ConditionalUnet1D {
+    pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        let (k, g, ps) = (cfg.kernel_size, cfg.n_groups, cfg.cond_predict_scale);
+        let res_second =
+            move |c: usize, cond_dim: usize, vb: VarBuilder| -> Result<Box<dyn StageBlock>> {
+                Ok(Box::new(CondResBlock::new(c, c, cond_dim, k, g, ps, vb)?))
+            };
+        Self::with_second_blocks(cfg, vb, &res_second)
+    }
+
+    pub(crate) fn with_second_blocks(
+        cfg: &Config,
+        vb: VarBuilder,
+        second: &SecondBlockFn,
+    ) -> Result<Self> {
+        if cfg.down_dims.is_empty() {
+            return Err(crate::Error::config("dp_unet: down_dims must not be empty"));
+        }
+        for &d in &cfg.down_dims {
+            if d % cfg.n_groups != 0 {
+                return Err(crate::Error::config(format!(
+                    "dp_unet: channel count {d} is not divisible by n_groups {}",
+                    cfg.n_groups
+                )));
+            }
+        }
+        let (k, g, ps) = (cfg.kernel_size, cfg.n_groups, cfg.cond_predict_scale);
+        let dsed = cfg.diffusion_step_embed_dim;
+        let cond_dim = dsed + cfg.global_cond_dim;
+        let mut all_dims = vec![cfg.input_dim];
+        all_dims.extend(&cfg.down_dims);
+        let in_out: Vec<(usize, usize)> = all_dims.windows(2).map(|w| (w[0], w[1])).collect();
+        let n_res = in_out.len();
+        let start_dim = cfg.down_dims[0];
+
+        let local_cond_encoder = if cfg.local_cond_dim > 0 {
+            let lvb = vb.pp("local_cond_encoder");
+            let d_out = in_out[0].1;
+            Some((
+                CondResBlock::new(cfg.local_cond_dim, d_out, cond_dim, k, g, ps, lvb.pp("0"))?,
+                CondResBlock::new(cfg.local_cond_dim, d_out, cond_dim, k, g, ps, lvb.pp("1"))?,
+            ))
+        } else {
+            None
+        };
+
+        let mut down = vec![];
+        for (i, &(d_in, d_out)) in in_out.iter().enumerate() {
+            let svb = vb.pp(format!("down_modules.{i}"));
+            let is_last = i + 1 >= n_res;
+            down.push(DownStage {
+                res: CondResBlock::new(d_in, d_out, cond_dim, k, g, ps, svb.pp("0"))?,
+                second: second(d_out, cond_dim, svb.pp("1"))?,
+                down: if is_last {
+                    None
+                } else {
+                    Some(downsample(d_out, svb.pp("2"))?)
+                },
+            });
+        }
+        let mid_dim = *all_dims.last().expect("non-empty");
+        let mid = (0..2)
+            .map(|i| {
+                CondResBlock::new(
+                    mid_dim,
+                    mid_dim,
+                    cond_dim,
+                    k,
+                    g,
+                    ps,
+                    vb.pp(format!("mid_modules.{i}")),
+                )
+            })
+            .collect::<Result<_>>()?;
+        let mut up = vec![];
+        for (i, &(d_in, d_out)) in in_out[1..].iter().rev().enumerate() {
+            let svb = vb.pp(format!("up_modules.{i}"));
+            let is_last = i + 1 >= n_res;
+            up.push(UpStage {
+                res: CondResBlock::new(2 * d_out, d_in, cond_dim, k, g, ps, svb.pp("0"))?,
+                second: second(d_in, cond_dim, svb.pp("1"))?,
+                up: if is_last {
+                    None
+                } else {
+                    Some(upsample(d_in, svb.pp("2"))?)
+                },
+            });
+        }
+        Ok(Self {
+            step_encoder: StepEncoder::new(dsed, vb.pp("diffusion_step_encoder"))?,
+            local_cond_encoder,
+            down,
+            mid,
+            up,
+            final_block: Conv1dBlock::new(start_dim, start_dim, k, g, vb.pp("final_conv.0"))?,
+            final_conv: candle_nn::conv1d(
+                start_dim,
+                cfg.input_dim,
+                1,
+                Default::default(),
+                vb.pp("final_conv.1"),
+            )?,
+            n_obs_steps: cfg.n_obs_steps,
+            global_cond_dim: cfg.global_cond_dim,
+        })
+    }
+
+    /// Full forward with an optional local condition (B, T, local_cond_dim).
+    pub fn forward_local(
+        &self,
+        sample: &Tensor,
+        timestep: &Tensor,
+        cond: Option<&Tensor>,
+        local_cond: Option<&Tensor>,
+        train: bool,
+    ) -> Result<Tensor> {
+        let b = sample.dim(0)?;
+        let t = super::timesteps_f32(timestep, b)?;
+        let mut global = self.step_encoder.forward(&t)?;
+        if self.global_cond_dim > 0 {
+            let c = cond.ok_or_else(|| {
+                crate::Error::input("this UNet is conditioned on observations: cond is required")
+            })?;
+            let flat = c.reshape((b, ()))?;
+            if flat.dim(1)? != self.global_cond_dim {
+                return Err(crate::Error::input(format!(
+                    "cond has {} features per sample, the UNet expects {} ({} obs steps)",
+                    flat.dim(1)?,
+                    self.global_cond_dim,
+                    self.n_obs_steps
+                )));
+            }
+            global = Tensor::cat(&[global, flat], 1)?;
+        }
+        let mut h_local = vec![];
+        if let (Some(lc), Some((r1, r2))) = (local_cond, &self.local_cond_encoder) {
+            let lc = lc.transpose(1, 2)?.contiguous()?;
+            h_local.push(r1.forward(&lc, &global)?);
+            h_local.push(r2.forward(&lc, &global)?);
+        }
+        let mut x = sample.transpose(1, 2)?.contiguous()?;
+        let mut skips = vec![];
+        for (i, stage) in self.down.iter().enumerate() {
+            x = stage.res.forward(&x, &global)?;
+            if i == 0 {
+                if let Some(h0) = h_local.first() {
+                    x = (x + h0)?;
+                }
+            }
+            x = stage.second.forward(&x, &global, &t, cond, train)?;
+            skips.push(x.clone());
+            if let Some(d) = &stage.down {
+                x = d.forward(&x)?;
+            }
+        }
+        for m in &self.mid {
+            x = m.forward(&x, &global)?;
+        }
+        for stage in &self.up {
+            let skip = skips
+                .pop()
+                .ok_or_else(|| crate::Error::input("UNet skip stack underflow"))?;
+            x = Tensor::cat(&[&x, &skip], 1)?;
+            x = stage.res.forward(&x, &global)?;
+            // diffusion_policy never adds the second local-condition feature (its index check
+            // is off by one); we keep that behaviour so that its checkpoints give its outputs.
+            x = stage.second.forward(&x, &global, &t, cond, train)?;
+            if let Some(u) = &stage.up {
+                x = u.forward(&x)?;
+            }
+        }
+        let x = self.final_conv.forward(&self.final_block.forward(&x)?)?;
+        Ok(x.transpose(1, 2)?.contiguous()?)
+    }
+}
+
+impl super::NoiseModel for ConditionalUnet1D {
+    fn forward_t(
+        &self,
+        sample: &Tensor,
+        timestep: &Tensor,
+        cond: Option<&Tensor>,
+        train: bool,
+    ) -> Result<Tensor> {
+        self.forward_local(sample, timestep, cond, None, train)
+    }
+}

@@ -1,0 +1,186 @@
+//! The noise-prediction networks.
+//!
+//! Every network maps a noisy action trajectory `sample` (B, horizon, action_dim), the diffusion
+//! `timestep` (B,) and the observation condition `cond` (B, To, obs_feature_dim) to a tensor
+//! shaped like `sample` (the predicted noise, or the clean sample).
+//!
+//! | family | file | what it is |
+//! |---|---|---|
+//! | `dp_transformer` | [`dp_transformer`] | diffusion_policy's TransformerForDiffusion |
+//! | `dp_unet` | [`dp_unet`] | diffusion_policy's ConditionalUnet1D |
+//! | `mtdp` | [`mtdp`] | DP-Transformer with Modulated Attention decoder blocks (4 variants) |
+//! | `dp_dit` | [`dp_dit`] | DiT blocks over the action tokens, no encoder-decoder |
+//! | `mudp` | [`mudp`] | DP-UNet with one Modulated Attention block per down / up stage |
+//!
+//! Weight names equal the PyTorch `state_dict` of the reference modules, so checkpoints load as
+//! they are.
+
+pub mod dp_dit;
+pub mod dp_transformer;
+pub mod dp_unet;
+pub mod mtdp;
+pub mod mudp;
+
+use candle_core::Tensor;
+use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+
+use crate::config::PolicyConfig;
+use crate::{Error, Result};
+
+/// A network that predicts the noise (or the clean sample) of a noisy action trajectory.
+pub trait NoiseModel: Send + Sync {
+    /// `sample` (B, T, Da), `timestep` (B,) of any numeric dtype, `cond` (B, To, Dc).
+    /// `train` enables dropout.
+    fn forward_t(
+        &self,
+        sample: &Tensor,
+        timestep: &Tensor,
+        cond: Option<&Tensor>,
+        train: bool,
+    ) -> Result<Tensor>;
+
+    /// Inference forward (no dropout).
+    fn forward(&self, sample: &Tensor, timestep: &Tensor, cond: Option<&Tensor>) -> Result<Tensor> {
+        self.forward_t(sample, timestep, cond, false)
+    }
+}
+
+/// The network of a policy, tagged by family.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(tag = "family", rename_all = "snake_case")]
+pub enum ModelConfig {
+    DpTransformer(dp_transformer::Config),
+    DpUnet(dp_unet::Config),
+    Mtdp(mtdp::Config),
+    DpDit(dp_dit::Config),
+    Mudp(mudp::Config),
+}
+
+/// The family names accepted by [`ModelConfig::family_from_name`].
+pub const FAMILIES: &[&str] = &["dp_transformer", "dp_unet", "mtdp", "dp_dit", "mudp"];
+
+impl ModelConfig {
+    /// The family name as written in configs (`mtdp`, `dp_unet`, ...).
+    pub fn family(&self) -> &'static str {
+        match self {
+            Self::DpTransformer(_) => "dp_transformer",
+            Self::DpUnet(_) => "dp_unet",
+            Self::Mtdp(_) => "mtdp",
+            Self::DpDit(_) => "dp_dit",
+            Self::Mudp(_) => "mudp",
+        }
+    }
+
+    /// The variant (MTDP only), e.g. `m_self_attention`.
+    pub fn variant(&self) -> Option<String> {
+        match self {
+            Self::Mtdp(c) => Some(c.variant.name().to_string()),
+            _ => None,
+        }
+    }
+
+    /// Builds the network; weights come from `vb` (names as the PyTorch state_dict).
+    pub fn build(&self, vb: VarBuilder) -> Result<Box<dyn NoiseModel>> {
+        Ok(match self {
+            Self::DpTransformer(c) => {
+                Box::new(dp_transformer::TransformerForDiffusion::new(c, vb)?)
+            }
+            Self::DpUnet(c) => Box::new(dp_unet::ConditionalUnet1D::new(c, vb)?),
+            Self::Mtdp(c) => Box::new(mtdp::Mtdp::new(c, vb)?),
+            Self::DpDit(c) => Box::new(dp_dit::DpDit::new(c, vb)?),
+            Self::Mudp(c) => Box::new(mudp::Mudp::new(c, vb)?),
+        })
+    }
+
+    /// The network's (input_dim, cond_dim, horizon) must match the policy's.
+    pub fn validate(&self, p: &PolicyConfig) -> Result<()> {
+        let (inp, cond, horizon, to) = self.io_dims();
+        let want_cond = p.obs.feature_dim();
+        let mut errs = vec![];
+        if inp != p.action_dim {
+            errs.push(format!(
+                "model input_dim {inp} != action_dim {}",
+                p.action_dim
+            ));
+        }
+        if cond != want_cond {
+            errs.push(format!(
+                "model cond_dim {cond} != observation feature size {want_cond}"
+            ));
+        }
+        if let Some(h) = horizon {
+            if h != p.horizon {
+                errs.push(format!("model horizon {h} != policy horizon {}", p.horizon));
+            }
+        }
+        if let Some(to) = to {
+            if to != p.n_obs_steps {
+                errs.push(format!(
+                    "model n_obs_steps {to} != policy n_obs_steps {}",
+                    p.n_obs_steps
+                ));
+            }
+        }
+        if errs.is_empty() {
+            Ok(())
+        } else {
+            Err(Error::config(errs.join("; ")))
+        }
+    }
+
+    /// (action input dim, per-step cond dim, horizon if fixed, To if fixed).
+    fn io_dims(&self) -> (usize, usize, Option<usize>, Option<usize>) {
+        match self {
+            Self::DpTransformer(c) => (
+                c.input_dim,
+                c.cond_dim,
+                Some(c.horizon),
+                Some(c.n_obs_steps),
+            ),
+            Self::Mtdp(c) => (
+                c.input_dim,
+                c.cond_dim,
+                Some(c.horizon),
+                Some(c.n_obs_steps),
+            ),
+            Self::DpDit(c) => (
+                c.input_dim,
+                c.cond_dim,
+                Some(c.horizon),
+                Some(c.n_obs_steps),
+            ),
+            Self::DpUnet(c) => (
+                c.input_dim,
+                c.global_cond_dim / c.n_obs_steps.max(1),
+                None,
+                Some(c.n_obs_steps),
+            ),
+            Self::Mudp(c) => (
+                c.unet.input_dim,
+                c.unet.global_cond_dim / c.unet.n_obs_steps.max(1),
+                None,
+                Some(c.unet.n_obs_steps),
+            ),
+        }
+    }
+}
+
+/// Converts a timestep tensor of any dtype to f32 of shape (B,), broadcasting a scalar.
+pub(crate) fn timesteps_f32(timestep: &Tensor, batch: usize) -> Result<Tensor> {
+    let t = timestep.to_dtype(candle_core::DType::F32)?;
+    let t = match t.rank() {
+        0 => t.reshape(1)?,
+        1 => t,
+        r => {
+            return Err(Error::input(format!(
+                "timestep must be a scalar or (B,), got rank {r}"
+            )))
+        }
+    };
+    Ok(if t.dim(0)? == 1 && batch != 1 {
+        t.broadcast_as(batch)?.contiguous()?
+    } else {
+        t
+    })
+}

@@ -1,0 +1,235 @@
+//! MTDP: the DP-Transformer with Modulated Attention decoder blocks.
+
+use candle_core::Tensor;
+use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+
+use super::dp_transformer::CondPath;
+use crate::nn::modulation::{modulate, AdaLnZero, ModulatedBlock};
+use crate::nn::transformer::{causal_mask, memory_mask};
+use crate::nn::{dropout, LayerNorm, Linear, DP_INIT};
+use crate::Result;
+
+/// The four Modulated Attention variants of the paper (Fig. 2).
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Variant {
+    /// (a) modulated self-attention + FFN, plain cross-attention (the paper's choice).
+    #[default]
+    MSelfAttention,
+    /// (b) plain self-attention, modulated cross-attention + FFN.
+    MCrossAttention,
+    /// (c) modulated self-attention + FFN, no cross-attention (DiT block).
+    DitSelfAttention,
+    /// (d) modulated cross-attention + FFN, no self-attention.
+    DitCrossAttention,
+}
+
+impl Variant {
+    pub const ALL: [Variant; 4] = [
+        Variant::MSelfAttention,
+        Variant::MCrossAttention,
+        Variant::DitSelfAttention,
+        Variant::DitCrossAttention,
+    ];
+    pub fn name(&self) -> &'static str {
+        match self {
+            Variant::MSelfAttention => "m_self_attention",
+            Variant::MCrossAttention => "m_cross_attention",
+            Variant::DitSelfAttention => "dit_self_attention",
+            Variant::DitCrossAttention => "dit_cross_attention",
+        }
+    }
+}
+
+impl std::str::FromStr for Variant {
+    type Err = crate::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        Variant::ALL
+            .into_iter()
+            .find(|v| v.name() == s)
+            .ok_or_else(|| crate::Error::Unknown {
+                kind: "MTDP variant",
+                name: s.into(),
+                expected: Variant::ALL.map(|v| v.name()).join(", "),
+            })
+    }
+}
+
+/// MTDP: DP-Transformer's arguments plus the variant.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct Config {
+    pub input_dim: usize,
+    pub output_dim: usize,
+    pub horizon: usize,
+    pub n_obs_steps: usize,
+    pub cond_dim: usize,
+    pub n_layer: usize,
+    pub n_head: usize,
+    pub n_emb: usize,
+    #[serde(default)]
+    pub p_drop_emb: f64,
+    #[serde(default)]
+    pub p_drop_attn: f64,
+    #[serde(default)]
+    pub causal_attn: bool,
+    #[serde(default)]
+    pub n_cond_layers: usize,
+    #[serde(default)]
+    pub variant: Variant,
+}
+
+/// DiT's final layer: modulated LayerNorm (shift, scale from `c`) then the output head.
+/// Names: `final_layer.adaLN_modulation.1`, `head`.
+#[derive(Clone, Debug)]
+pub(crate) struct ModulatedHead {
+    ada: AdaLnZero,
+    norm: LayerNorm,
+    head: Linear,
+}
+
+impl ModulatedHead {
+    pub(crate) fn new(
+        n_emb: usize,
+        c_dim: usize,
+        out: usize,
+        zero_head: bool,
+        vb: &VarBuilder,
+    ) -> Result<Self> {
+        Ok(Self {
+            ada: AdaLnZero::new(c_dim, n_emb, 2, vb.pp("final_layer"))?,
+            norm: LayerNorm::no_affine(n_emb, 1e-6),
+            head: if zero_head {
+                Linear::zeros(n_emb, out, vb.pp("head"))?
+            } else {
+                Linear::with_init(n_emb, out, DP_INIT, vb.pp("head"))?
+            },
+        })
+    }
+
+    pub(crate) fn forward_t(&self, x: &Tensor, c: &Tensor, train: bool) -> Result<Tensor> {
+        let m = self.ada.forward(c)?;
+        let h = modulate(&self.norm.forward_t(x, train)?, &m[0], &m[1])?;
+        self.head.forward(&h)
+    }
+}
+
+/// MTDP: DP-Transformer's condition encoder; every decoder layer a Modulated Attention block.
+///
+/// The modulation vector is `cond_proj(flatten(encoder output))`: one Linear over the
+/// concatenated condition tokens `[time, obs_1..obs_To]` (see docs/architecture.md).
+pub struct Mtdp {
+    input_emb: Linear,
+    pos_emb: Tensor,
+    cond: CondPath,
+    cond_proj: Linear,
+    blocks: Vec<ModulatedBlock>,
+    final_layer: ModulatedHead,
+    mask: Option<Tensor>,
+    memory_mask: Option<Tensor>,
+    t_cond: usize,
+    p_drop_emb: f64,
+}
+
+impl Mtdp {
+    pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        let n = cfg.n_emb;
+        let t = cfg.horizon;
+        let t_cond = 1 + if cfg.cond_dim > 0 { cfg.n_obs_steps } else { 0 };
+        let dev = vb.device().clone();
+        let cond = CondPath::new(
+            n,
+            cfg.n_head,
+            cfg.cond_dim,
+            t_cond,
+            cfg.n_cond_layers,
+            cfg.p_drop_emb,
+            cfg.p_drop_attn,
+            &vb,
+        )?;
+        let blocks = (0..cfg.n_layer)
+            .map(|i| {
+                ModulatedBlock::new(
+                    cfg.variant,
+                    n,
+                    cfg.n_head,
+                    n,
+                    4 * n,
+                    cfg.p_drop_attn,
+                    vb.pp(format!("decoder.layers.{i}")),
+                )
+            })
+            .collect::<Result<_>>()?;
+        Ok(Self {
+            input_emb: Linear::with_init(cfg.input_dim, n, DP_INIT, vb.pp("input_emb"))?,
+            pos_emb: vb.get_with_hints((1, t, n), "pos_emb", DP_INIT)?,
+            cond,
+            cond_proj: Linear::with_init(t_cond * n, n, DP_INIT, vb.pp("cond_proj"))?,
+            blocks,
+            final_layer: ModulatedHead::new(n, n, cfg.output_dim, false, &vb)?,
+            mask: if cfg.causal_attn {
+                Some(causal_mask(t, &dev)?)
+            } else {
+                None
+            },
+            memory_mask: if cfg.causal_attn && cfg.cond_dim > 0 {
+                Some(memory_mask(t, t_cond, &dev)?)
+            } else {
+                None
+            },
+            t_cond,
+            p_drop_emb: cfg.p_drop_emb,
+        })
+    }
+
+    /// Encoder output (B, 1 + To, n_emb) and the modulation vector (B, n_emb).
+    pub fn condition(
+        &self,
+        t: &Tensor,
+        cond: Option<&Tensor>,
+        train: bool,
+    ) -> Result<(Tensor, Tensor)> {
+        let memory = self.cond.forward_t(t, cond, train)?;
+        let b = memory.dim(0)?;
+        let c = self.cond_proj.forward(&memory.reshape((b, ()))?)?;
+        debug_assert_eq!(memory.dim(1)?, self.t_cond);
+        Ok((memory, c))
+    }
+
+    /// The blocks (exposed for tests of the identity-at-init property).
+    pub fn blocks(&self) -> &[ModulatedBlock] {
+        &self.blocks
+    }
+}
+
+impl super::NoiseModel for Mtdp {
+    fn forward_t(
+        &self,
+        sample: &Tensor,
+        timestep: &Tensor,
+        cond: Option<&Tensor>,
+        train: bool,
+    ) -> Result<Tensor> {
+        let b = sample.dim(0)?;
+        let t = super::timesteps_f32(timestep, b)?;
+        let (memory, c) = self.condition(&t, cond, train)?;
+        let x = self.input_emb.forward(sample)?;
+        let n = x.dim(1)?;
+        let mut x = dropout(
+            &x.broadcast_add(&self.pos_emb.narrow(1, 0, n)?)?,
+            self.p_drop_emb,
+            train,
+        )?;
+        for blk in &self.blocks {
+            x = blk.forward_t(
+                &x,
+                Some(&memory),
+                &c,
+                self.mask.as_ref(),
+                self.memory_mask.as_ref(),
+                train,
+            )?;
+        }
+        self.final_layer.forward_t(&x, &c, train)
+    }
+}
