@@ -342,7 +342,9 @@ impl ConditionalUnet1D {
             down,
             mid,
             up,
-            final_block: Conv1dBlock::new(start_dim, start_dim, k, g, vb.pp("final_conv.0"))?,
+            // diffusion_policy builds the final block with Conv1dBlock's default of 8 groups,
+            // whatever n_groups says; checkpoints depend on it.
+            final_block: Conv1dBlock::new(start_dim, start_dim, k, 8, vb.pp("final_conv.0"))?,
             final_conv: candle_nn::conv1d(
                 start_dim,
                 cfg.input_dim,

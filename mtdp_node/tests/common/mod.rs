@@ -1,0 +1,53 @@
+//! Helpers shared by the integration tests: fixture loading and tensor comparison.
+#![allow(dead_code)]
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+use candle_core::{Device, Tensor};
+
+pub fn fixture(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures")
+        .join(name)
+}
+
+/// Tensors and metadata of a fixture safetensors file.
+pub fn load_fixture(name: &str) -> (HashMap<String, Tensor>, HashMap<String, String>) {
+    let path = fixture(name);
+    let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).expect("safetensors header");
+    let md = meta.metadata().clone().unwrap_or_default();
+    let ts = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).expect("tensors");
+    (ts, md.into_iter().collect())
+}
+
+/// Max |a - b| and max |b|.
+pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> (f32, f32) {
+    assert_eq!(a.dims(), b.dims(), "shape mismatch");
+    let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let d = a
+        .iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max);
+    let m = b.iter().map(|x| x.abs()).fold(0f32, f32::max);
+    (d, m)
+}
+
+/// Asserts `got` matches `want` within `rel * max(1, max|want|)`.
+pub fn assert_close(got: &Tensor, want: &Tensor, rel: f32, what: &str) {
+    let (d, m) = max_abs_diff(got, want);
+    let tol = rel * m.max(1.0);
+    assert!(d <= tol, "{what}: max abs error {d:e} > tolerance {tol:e}");
+    eprintln!("{what}: max abs error {d:e} (tolerance {tol:e})");
+}
+
+/// Sub-map of the tensors under `prefix.`, prefix kept.
+pub fn with_prefix(ts: &HashMap<String, Tensor>, prefix: &str) -> HashMap<String, Tensor> {
+    ts.iter()
+        .filter(|(k, _)| k.starts_with(prefix))
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect()
+}

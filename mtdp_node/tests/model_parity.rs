@@ -1,0 +1,68 @@
+//! Forward-pass parity of DP-Transformer and DP-UNet with the PyTorch reference
+//! (fixtures produced by diffusion_policy's modules in eval mode).
+
+mod common;
+
+use candle_core::Device;
+use common::{assert_close, load_fixture, with_prefix};
+use mtdp::checkpoint::{strict_var_builder, StrictWeights};
+use mtdp::model::{dp_transformer, dp_unet, ModelConfig};
+
+fn run(name: &str, build: impl Fn(&serde_json::Value) -> ModelConfig, cond_key: &str) {
+    let (ts, md) = load_fixture(name);
+    let cfg_json: serde_json::Value = serde_json::from_str(&md["config"]).expect("config json");
+    let cfg = build(&cfg_json);
+    let weights = StrictWeights::new(with_prefix(&ts, "model."));
+    let model = cfg
+        .build(strict_var_builder(&weights, &Device::Cpu).pp("model"))
+        .expect("build");
+    weights.finish(&["model."]).expect("every weight matches");
+    let sample = &ts["input.sample"];
+    let t = &ts["input.timestep"];
+    let mut cond = ts[cond_key].clone();
+    if cond.rank() == 2 {
+        cond = cond.unsqueeze(1).unwrap();
+    }
+    let out = model.forward(sample, t, Some(&cond)).expect("forward");
+    assert_close(&out, &ts["output"], 1e-4, name);
+}
+
+fn transformer(v: &serde_json::Value) -> ModelConfig {
+    ModelConfig::DpTransformer(
+        serde_json::from_value::<dp_transformer::Config>(v.clone()).expect("cfg"),
+    )
+}
+
+fn unet(v: &serde_json::Value) -> ModelConfig {
+    let mut v = v.clone();
+    v["n_obs_steps"] = 1.into();
+    ModelConfig::DpUnet(serde_json::from_value::<dp_unet::Config>(v).expect("cfg"))
+}
+
+#[test]
+fn dp_transformer_causal_mlp_condition_encoder() {
+    run(
+        "dp_transformer_causal_mlpcond.safetensors",
+        transformer,
+        "input.cond",
+    );
+}
+
+#[test]
+fn dp_transformer_noncausal_transformer_condition_encoder() {
+    run(
+        "dp_transformer_noncausal_enc2.safetensors",
+        transformer,
+        "input.cond",
+    );
+}
+
+#[test]
+fn dp_unet_film_scale_and_bias() {
+    run("dp_unet_film_scale.safetensors", unet, "input.global_cond");
+}
+
+#[test]
+fn dp_unet_film_bias_only() {
+    run("dp_unet_film_bias.safetensors", unet, "input.global_cond");
+}
