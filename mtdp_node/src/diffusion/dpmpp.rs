@@ -11,6 +11,9 @@
 //! step had zero length (a repeated timestep, which `linspace` yields for N close to T) the step
 //! falls back to first order, where diffusers divides by zero.
 //!
+//! As in diffusers, `clip_sample` does not apply here (no thresholding); epsilon and sample
+//! predictions are supported.
+//!
 //! The solver is deterministic (`needs_noise` is always false); the x0 prediction of the
 //! previous step is kept between calls and cleared by [`Sampler::reset`] or at step 0.
 
