@@ -1,7 +1,17 @@
 //! Vision: the image encoder of image-conditioned policies.
 //!
-//! (skeleton: the lead defines the config; the ResNet-18, heads, crops and the observation
-//! encoder are filled in by the vision work.)
+//! - [`resnet`]: torchvision ResNet-18 trunk with GroupNorm (torchvision weight names).
+//! - [`spatial_softmax`]: the SpatialSoftmax keypoint head (robomimic / LeRobot).
+//! - [`crop`]: random / center crops and resizing of (N, C, H, W) images.
+//! - [`obs_encoder`]: one observation step (cameras + low-dim) -> one feature vector.
+
+pub mod crop;
+pub mod obs_encoder;
+pub mod resnet;
+pub mod spatial_softmax;
+
+pub use obs_encoder::ObsEncoder;
+pub use resnet::ResNet18;
 
 use serde::{Deserialize, Serialize};
 
@@ -15,22 +25,17 @@ pub enum VisionNorm {
 }
 
 /// How the ResNet's feature map becomes a vector.
-#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq, Default)]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum PoolHead {
     /// Global average pool: 512 features (diffusion_policy's image policy with a torchvision trunk).
+    #[default]
     GlobalAvg,
     /// SpatialSoftmax keypoints then Linear (robomimic / LeRobot).
     SpatialSoftmax {
         num_keypoints: usize,
         out_dim: usize,
     },
-}
-
-impl Default for PoolHead {
-    fn default() -> Self {
-        PoolHead::GlobalAvg
-    }
 }
 
 /// The image encoder.

@@ -1,0 +1,311 @@
+//! torchvision's ResNet-18 with GroupNorm in place of BatchNorm: the image backbone of the
+//! image policies (diffusion_policy's `get_resnet("resnet18")` with `fc = Identity` and
+//! `replace_bn_with_gn`).
+//!
+//! # Structure (input (B, 3, H, W), H = W = 84 gives the sizes in brackets)
+//!
+//! | name | layer | output |
+//! |---|---|---|
+//! | `conv1` | Conv2d(3, 64, 7, stride 2, pad 3, no bias) | (B, 64, 42, 42) |
+//! | `bn1` | GroupNorm(4, 64), ReLU | |
+//! | | MaxPool(3, stride 2, pad 1) | (B, 64, 21, 21) |
+//! | `layer1.{0,1}` | BasicBlock(64 -> 64) | (B, 64, 21, 21) |
+//! | `layer2.{0,1}` | BasicBlock(64 -> 128, first stride 2) | (B, 128, 11, 11) |
+//! | `layer3.{0,1}` | BasicBlock(128 -> 256, first stride 2) | (B, 256, 6, 6) |
+//! | `layer4.{0,1}` | BasicBlock(256 -> 512, first stride 2) | (B, 512, 3, 3) |
+//! | | global average pool (`fc` = Identity) | (B, 512) |
+//!
+//! A BasicBlock is `conv1` (3x3, stride s, pad 1, no bias) -> `bn1` -> ReLU -> `conv2` (3x3,
+//! pad 1, no bias) -> `bn2`, plus the identity or, where the stride or the width changes,
+//! `downsample.0` (1x1 conv, stride s, no bias) -> `downsample.1` (norm); then ReLU. Every norm
+//! is `GroupNorm(C / 16, C)` with eps 1e-5 and affine `weight` / `bias`. The weight names are
+//! exactly torchvision's `state_dict` keys (`conv1.weight`, `bn1.weight`, `bn1.bias`,
+//! `layer2.0.downsample.0.weight`, ...), so a torchvision / diffusion_policy state dict loads
+//! one to one. Fresh weights follow torchvision's init: convs Kaiming-normal (fan-out, ReLU
+//! gain), norms weight 1 and bias 0.
+//!
+//! Every layer here is differentiable. candle's `max_pool2d` has no backward pass unless the
+//! kernel equals the stride, so in training the 3x3 / stride-2 max pool is composed from
+//! `narrow`, `reshape` and `maximum` (same values; see [`max_pool_3x3_s2`]); in evaluation it
+//! uses candle's pooling kernel.
+
+use candle_core::{Tensor, D};
+use candle_nn::{Init, VarBuilder};
+
+use super::VisionNorm;
+use crate::{Error, Result};
+
+/// Channels of the final feature map.
+pub const RESNET18_CHANNELS: usize = 512;
+
+/// A bias-free 2-D convolution (`weight` (C_out, C_in, k, k)).
+#[derive(Clone, Debug)]
+pub struct Conv2d {
+    pub weight: Tensor,
+    pub stride: usize,
+    pub padding: usize,
+}
+
+impl Conv2d {
+    /// Kaiming-normal (fan-out, ReLU gain) weight, as torchvision's ResNet init.
+    pub fn new(
+        c_in: usize,
+        c_out: usize,
+        kernel: usize,
+        stride: usize,
+        padding: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let fan_out = (c_out * kernel * kernel) as f64;
+        let init = Init::Randn {
+            mean: 0.0,
+            stdev: (2.0 / fan_out).sqrt(),
+        };
+        let weight = vb.get_with_hints((c_out, c_in, kernel, kernel), "weight", init)?;
+        Ok(Self {
+            weight,
+            stride,
+            padding,
+        })
+    }
+
+    /// With `train`, a strided conv over an input whose height and width leave different
+    /// remainders gets zero rows / columns appended (never read by any window, so the output is
+    /// unchanged): candle 0.11's conv2d backward derives the transposed conv's output padding
+    /// from the height alone and fails on such inputs otherwise.
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let k = self.weight.dim(2)?;
+        if train && self.stride > 1 {
+            let (_, _, h, w) = x.dims4()?;
+            let rem = |n: usize| (n + 2 * self.padding).saturating_sub(k) % self.stride;
+            let (rh, rw) = (rem(h), rem(w));
+            if rh != rw {
+                let r = rh.max(rw);
+                let x = x
+                    .pad_with_zeros(2, 0, r - rh)?
+                    .pad_with_zeros(3, 0, r - rw)?;
+                return Ok(x.conv2d(&self.weight, self.padding, self.stride, 1, 1)?);
+            }
+        }
+        Ok(x.conv2d(&self.weight, self.padding, self.stride, 1, 1)?)
+    }
+}
+
+/// `nn.GroupNorm(groups, channels)` over (B, C, ...) inputs, eps 1e-5, affine.
+#[derive(Clone, Debug)]
+pub struct GroupNorm {
+    pub weight: Tensor,
+    pub bias: Tensor,
+    pub groups: usize,
+    pub eps: f64,
+}
+
+impl GroupNorm {
+    pub fn new(channels: usize, groups: usize, vb: VarBuilder) -> Result<Self> {
+        if groups == 0 || channels % groups != 0 {
+            return Err(Error::config(format!(
+                "GroupNorm: {groups} groups do not divide {channels} channels"
+            )));
+        }
+        let weight = vb.get_with_hints(channels, "weight", Init::Const(1.0))?;
+        let bias = vb.get_with_hints(channels, "bias", Init::Const(0.0))?;
+        Ok(Self {
+            weight,
+            bias,
+            groups,
+            eps: 1e-5,
+        })
+    }
+
+    /// The norm the ResNet uses for `channels` channels.
+    pub fn for_resnet(norm: VisionNorm, channels: usize, vb: VarBuilder) -> Result<Self> {
+        match norm {
+            VisionNorm::GroupNorm => Self::new(channels, channels / 16, vb),
+        }
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims();
+        if dims.len() < 3 {
+            return Err(Error::input(format!(
+                "GroupNorm expects (B, C, ...), got {:?}",
+                x.shape()
+            )));
+        }
+        let (b, c) = (dims[0], dims[1]);
+        if c != self.weight.dim(0)? {
+            return Err(Error::input(format!(
+                "GroupNorm over {} channels got {:?}",
+                self.weight.dim(0)?,
+                x.shape()
+            )));
+        }
+        let n = x.elem_count() / (b * self.groups);
+        let xg = x.reshape((b, self.groups, n))?;
+        let mean = (xg.sum_keepdim(D::Minus1)? / n as f64)?;
+        let xc = xg.broadcast_sub(&mean)?;
+        let var = (xc.sqr()?.sum_keepdim(D::Minus1)? / n as f64)?;
+        let y = xc.broadcast_mul(&(var + self.eps)?.sqrt()?.recip()?)?;
+        let mut shape = vec![1usize; dims.len()];
+        shape[1] = c;
+        let w = self.weight.reshape(shape.as_slice())?;
+        let bias = self.bias.reshape(shape.as_slice())?;
+        Ok(y.reshape(dims)?.broadcast_mul(&w)?.broadcast_add(&bias)?)
+    }
+}
+
+/// torchvision's `BasicBlock` (expansion 1).
+#[derive(Clone, Debug)]
+pub struct BasicBlock {
+    conv1: Conv2d,
+    bn1: GroupNorm,
+    conv2: Conv2d,
+    bn2: GroupNorm,
+    downsample: Option<(Conv2d, GroupNorm)>,
+}
+
+impl BasicBlock {
+    fn new(
+        c_in: usize,
+        c_out: usize,
+        stride: usize,
+        norm: VisionNorm,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let downsample = if stride != 1 || c_in != c_out {
+            let ds = vb.pp("downsample");
+            Some((
+                Conv2d::new(c_in, c_out, 1, stride, 0, ds.pp("0"))?,
+                GroupNorm::for_resnet(norm, c_out, ds.pp("1"))?,
+            ))
+        } else {
+            None
+        };
+        Ok(Self {
+            conv1: Conv2d::new(c_in, c_out, 3, stride, 1, vb.pp("conv1"))?,
+            bn1: GroupNorm::for_resnet(norm, c_out, vb.pp("bn1"))?,
+            conv2: Conv2d::new(c_out, c_out, 3, 1, 1, vb.pp("conv2"))?,
+            bn2: GroupNorm::for_resnet(norm, c_out, vb.pp("bn2"))?,
+            downsample,
+        })
+    }
+
+    fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let y = self.bn1.forward(&self.conv1.forward_t(x, train)?)?.relu()?;
+        let y = self.bn2.forward(&self.conv2.forward_t(&y, train)?)?;
+        let identity = match &self.downsample {
+            Some((conv, norm)) => norm.forward(&conv.forward_t(x, train)?)?,
+            None => x.clone(),
+        };
+        Ok((y + identity)?.relu()?)
+    }
+}
+
+/// ResNet-18 trunk (everything but `fc`).
+#[derive(Clone, Debug)]
+pub struct ResNet18 {
+    conv1: Conv2d,
+    bn1: GroupNorm,
+    layers: Vec<[BasicBlock; 2]>,
+}
+
+impl ResNet18 {
+    /// Builds (or loads, depending on `vb`) the trunk; `vb` is the prefix under which the
+    /// torchvision names live (e.g. `obs_encoder.obs_nets.image`).
+    pub fn new(norm: VisionNorm, vb: VarBuilder) -> Result<Self> {
+        let conv1 = Conv2d::new(3, 64, 7, 2, 3, vb.pp("conv1"))?;
+        let bn1 = GroupNorm::for_resnet(norm, 64, vb.pp("bn1"))?;
+        let mut layers = Vec::with_capacity(4);
+        let mut c_in = 64;
+        for (i, c_out) in [64usize, 128, 256, 512].into_iter().enumerate() {
+            let stride = if i == 0 { 1 } else { 2 };
+            let lv = vb.pp(format!("layer{}", i + 1));
+            layers.push([
+                BasicBlock::new(c_in, c_out, stride, norm, lv.pp("0"))?,
+                BasicBlock::new(c_out, c_out, 1, norm, lv.pp("1"))?,
+            ]);
+            c_in = c_out;
+        }
+        Ok(Self { conv1, bn1, layers })
+    }
+
+    /// The layer4 feature map (B, 512, h, w) of images (B, 3, H, W); see
+    /// [`feature_map_size`] for h and w.
+    pub fn forward_features(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let (_, c, h, w) = x.dims4().map_err(|_| {
+            Error::input(format!("ResNet expects (B, 3, H, W), got {:?}", x.shape()))
+        })?;
+        if c != 3 || h == 0 || w == 0 {
+            return Err(Error::input(format!(
+                "ResNet expects (B, 3, H, W), got {:?}",
+                x.shape()
+            )));
+        }
+        let y = self.bn1.forward(&self.conv1.forward_t(x, train)?)?.relu()?;
+        let mut y = max_pool_3x3_s2(&y, train)?;
+        for blocks in &self.layers {
+            for block in blocks {
+                y = block.forward_t(&y, train)?;
+            }
+        }
+        Ok(y)
+    }
+
+    /// The global-average-pooled features (B, 512) (torchvision's output with `fc = Identity`).
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        global_avg_pool(&self.forward_features(x, train)?)
+    }
+}
+
+/// Mean over the spatial dimensions: (B, C, h, w) -> (B, C).
+pub fn global_avg_pool(x: &Tensor) -> Result<Tensor> {
+    let (b, c, h, w) = x.dims4()?;
+    Ok((x.reshape((b, c, h * w))?.sum(D::Minus1)? / (h * w) as f64)?)
+}
+
+/// Spatial size of the layer4 feature map for an (H, W) input: five halvings, each
+/// `(n - 1) / 2 + 1` (84 -> 3, 76 -> 3, 96 -> 3, 224 -> 7).
+pub fn feature_map_size(h: usize, w: usize) -> (usize, usize) {
+    let halve = |n: usize| (n.max(1) - 1) / 2 + 1;
+    let f = |mut n: usize| {
+        for _ in 0..5 {
+            n = halve(n);
+        }
+        n
+    };
+    (f(h), f(w))
+}
+
+/// `MaxPool2d(kernel 3, stride 2, padding 1)` of a non-negative (post-ReLU) input.
+///
+/// Zero padding stands in for PyTorch's -inf padding: every window holds at least one real
+/// element, and all of them are >= 0 here, so the maxima are the same. With `train` the pool is
+/// composed from differentiable ops (candle's pooling kernel has no backward pass for a kernel
+/// larger than its stride); otherwise candle's kernel runs.
+pub fn max_pool_3x3_s2(x: &Tensor, train: bool) -> Result<Tensor> {
+    let xp = x.pad_with_zeros(2, 1, 1)?.pad_with_zeros(3, 1, 1)?;
+    if !train {
+        return Ok(xp.max_pool2d_with_stride(3, 2)?);
+    }
+    let rows = max3_stride2(&xp, 2)?;
+    max3_stride2(&rows, 3)
+}
+
+/// Along `dim` of a padded tensor (length L = n + 2): out[i] = max(x[2i], x[2i+1], x[2i+2]) for
+/// i < (n - 1) / 2 + 1.
+fn max3_stride2(x: &Tensor, dim: usize) -> Result<Tensor> {
+    let len = x.dim(dim)?;
+    let n_out = (len - 3) / 2 + 1;
+    // One more zero on the right so that the window starting at 2 can be split in pairs too.
+    let x = x.pad_with_zeros(dim, 0, 1)?;
+    let mut split: Vec<usize> = x.dims().to_vec();
+    split[dim] = n_out;
+    split.insert(dim + 1, 2);
+    let pairs = x.narrow(dim, 0, 2 * n_out)?.reshape(split.as_slice())?;
+    let next = x.narrow(dim, 2, 2 * n_out)?.reshape(split.as_slice())?;
+    let m = pairs
+        .narrow(dim + 1, 0, 1)?
+        .maximum(&pairs.narrow(dim + 1, 1, 1)?)?
+        .maximum(&next.narrow(dim + 1, 0, 1)?)?;
+    Ok(m.squeeze(dim + 1)?)
+}
