@@ -7,6 +7,7 @@
 //!   transformer layers, adaLN-Zero modulation, 1-D conv blocks).
 //! - [`model`]: the noise-prediction networks (DP-Transformer, DP-UNet, MTDP, DP-DiT, MUDP).
 //! - [`vision`]: the image encoder (ResNet-18, GroupNorm option, pooling heads, crops).
+//! - [`dataset`]: training datasets (replay-buffer zarr, robomimic HDF5) and sequence sampling.
 //! - [`normalizer`]: diffusion_policy's LinearNormalizer.
 //! - [`policy`]: observation window in, action chunk out; also the training loss.
 //! - [`checkpoint`]: the self-describing safetensors checkpoint.
@@ -14,6 +15,7 @@
 
 pub mod checkpoint;
 pub mod config;
+pub mod dataset;
 pub mod diffusion;
 pub mod error;
 pub mod import_dp;
