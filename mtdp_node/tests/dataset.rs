@@ -760,3 +760,44 @@ fn batch_throughput() {
     assert!(low > 20_000.0, "lowdim batches at {low:.0} samples/s");
     assert!(im2 > 500.0, "image batches at {im2:.0} samples/s");
 }
+
+#[test]
+fn fields_layout_concatenates_robomimic_keys() {
+    // diffusion_policy's robomimic lowdim datasets concatenate obs keys into one `obs` vector
+    let yaml = format!(
+        "path: {}\nformat: robomimic_hdf5\nlayout:\n  fields:\n    - name: obs\n      parts:\n        \
+         - {{key: robot0_eef_pos}}\n        - {{key: robot0_gripper_qpos, cols: [1, 2]}}\n",
+        f("robomimic.hdf5").display()
+    );
+    let cfg: DatasetConfig = serde_yaml::from_str(&yaml).unwrap();
+    let spec = ObsSpec {
+        low_dim: vec![LowDimSpec {
+            name: "obs".into(),
+            dim: 4,
+        }],
+        ..Default::default()
+    };
+    let d = cfg.load(&spec, &SequenceConfig::new(2, 1, 1)).unwrap();
+    let obs = d.buffer.get("obs").unwrap();
+    assert_eq!(obs.shape(), &[d.buffer.n_steps(), 4]);
+    // demo_1, step 1 is row 3 (demo_0 has 2 steps)
+    let row = &obs.as_f32().unwrap()[3 * 4..4 * 4];
+    assert_eq!(row, [1.1, 1.11, 1.12, -1.0 - 0.5 - 1.0]);
+    // horizon 2, no padding: demo k gives T - 1 windows
+    assert_eq!(d.train.len(), (0..11).map(|k| 1 + k % 3).sum::<usize>());
+}
+
+#[test]
+fn layout_names_round_trip_and_unknown_ones_are_named() {
+    for l in [Layout::Keys, Layout::PushtLowdim, Layout::PushtImage] {
+        let y = serde_yaml::to_string(&l).unwrap();
+        assert_eq!(serde_yaml::from_str::<Layout>(&y).unwrap(), l);
+    }
+    let e = serde_yaml::from_str::<Layout>("pusht_lowdimm")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("pusht_lowdimm") && e.contains("pusht_image"),
+        "{e}"
+    );
+}

@@ -7,7 +7,7 @@
 //! - [`replay_zarr`]: diffusion_policy's replay-buffer zarr (`data/<key>`, `meta/episode_ends`).
 //! - [`robomimic_hdf5`]: robomimic HDF5 (`data/demo_N/obs/<key>`, `data/demo_N/actions`).
 //! - [`view`]: which dataset arrays become which policy inputs (PushT lowdim / image layouts,
-//!   or the keys of an [`ObsSpec`](crate::config::ObsSpec)).
+//!   or the keys of an [`ObsSpec`]).
 //! - [`sequence`]: windows of `horizon` steps with edge padding, the train / validation split by
 //!   episode, and seeded batches gathered into contiguous `Vec<f32>`.
 //! - [`numpy_rng`]: numpy's `default_rng(seed).choice(..., replace=False)`, so the split picks the

@@ -185,6 +185,23 @@ mod tests {
     use super::*;
 
     #[test]
+    fn matches_numpy_1_26() {
+        // np.random.PCG64(42).random_raw(3)
+        let mut r = NumpyRng::new(42);
+        let raw: Vec<u64> = (0..3).map(|_| r.next_u64()).collect();
+        assert_eq!(
+            raw,
+            [
+                14276969152011380360,
+                8095878257575067585,
+                15838336090824644132
+            ]
+        );
+        // sorted(np.random.default_rng(42).choice(10, 3, replace=False))
+        assert_eq!(NumpyRng::new(42).choice_set(10, 3), [0, 6, 9]);
+    }
+
+    #[test]
     fn choice_set_is_a_set_of_the_requested_size() {
         let mut r = NumpyRng::new(7);
         for (pop, size) in [(10, 3), (10, 10), (20_000, 2_000), (1, 0)] {

@@ -56,15 +56,53 @@ impl Field {
     }
 }
 
-/// How a dataset's arrays map to the policy's inputs.
+/// How a dataset's arrays map to the policy's inputs. In YAML: `keys`, `pusht_lowdim`,
+/// `pusht_image`, or `{fields: [{name, parts: [{key, cols}]}]}`.
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq, Default)]
-#[serde(rename_all = "snake_case")]
+#[serde(try_from = "LayoutRepr", into = "LayoutRepr")]
 pub enum Layout {
     #[default]
     Keys,
     PushtLowdim,
     PushtImage,
     Fields(Vec<Field>),
+}
+
+/// The config-file form of [`Layout`]: a name, or a map with `fields`.
+#[derive(Serialize, Deserialize, Clone)]
+#[serde(untagged)]
+enum LayoutRepr {
+    Name(String),
+    Fields { fields: Vec<Field> },
+}
+
+impl TryFrom<LayoutRepr> for Layout {
+    type Error = String;
+    fn try_from(r: LayoutRepr) -> std::result::Result<Self, String> {
+        match r {
+            LayoutRepr::Name(n) => match n.as_str() {
+                "keys" => Ok(Layout::Keys),
+                "pusht_lowdim" => Ok(Layout::PushtLowdim),
+                "pusht_image" => Ok(Layout::PushtImage),
+                _ => Err(format!(
+                    "unknown dataset layout `{n}` (expected keys, pusht_lowdim, pusht_image or \
+                     {{fields: [...]}})"
+                )),
+            },
+            LayoutRepr::Fields { fields } => Ok(Layout::Fields(fields)),
+        }
+    }
+}
+
+impl From<Layout> for LayoutRepr {
+    fn from(l: Layout) -> Self {
+        match l {
+            Layout::Keys => LayoutRepr::Name("keys".into()),
+            Layout::PushtLowdim => LayoutRepr::Name("pusht_lowdim".into()),
+            Layout::PushtImage => LayoutRepr::Name("pusht_image".into()),
+            Layout::Fields(fields) => LayoutRepr::Fields { fields },
+        }
+    }
 }
 
 /// The fields of one layout, resolved.
