@@ -1,0 +1,605 @@
+//! Maps a diffusion_policy cfg (as JSON) and its state_dict shapes to our [`PolicyConfig`].
+//!
+//! Hyperparameters come from `cfg.policy` (`model`, `noise_scheduler`, horizons, dims); where a
+//! key is absent the reference constructor's default applies. Whatever the weight shapes reveal
+//! (embedding width, layer counts, input / condition sizes, FiLM mode) is cross-checked, and a
+//! disagreement is an error naming both numbers. Policies we cannot run faithfully (image
+//! policies, inpainting conditioning, `pred_action_steps_only`) are refused with the reason.
+
+use std::collections::BTreeMap;
+
+use candle_core::Tensor;
+use serde_json::Value as Json;
+
+use crate::config::{LowDimSpec, ObsSpec, PolicyConfig};
+use crate::diffusion::{
+    BetaSchedule, PredictionType, SamplerKind, SamplerSpec, ScheduleConfig, TimestepSpacing,
+};
+use crate::model::{dp_transformer, dp_unet, ModelConfig};
+use crate::{Error, Result};
+
+/// The result of the mapping, with the reference class names for the metadata.
+#[derive(Debug)]
+pub struct Mapped {
+    pub config: PolicyConfig,
+    pub policy_target: String,
+    pub model_target: String,
+    pub scheduler_target: String,
+    /// Behaviour of the reference that our config cannot express exactly.
+    pub notes: Vec<String>,
+}
+
+/// A view of one cfg section with typed getters whose errors name the full key.
+struct Section<'a> {
+    path: String,
+    v: &'a Json,
+}
+
+impl<'a> Section<'a> {
+    fn sub(&self, key: &str) -> Result<Section<'a>> {
+        match self.v.get(key) {
+            Some(v @ Json::Object(_)) => Ok(Section {
+                path: format!("{}.{key}", self.path),
+                v,
+            }),
+            Some(other) => Err(Error::config(format!(
+                "{}.{key} is not a mapping (found {other})",
+                self.path
+            ))),
+            None => Err(Error::config(format!("{}.{key} is missing", self.path))),
+        }
+    }
+    fn raw(&self, key: &str) -> Option<&'a Json> {
+        self.v.get(key).filter(|v| !v.is_null())
+    }
+    fn bad(&self, key: &str, want: &str, found: &Json) -> Error {
+        let hint = match found {
+            Json::String(s) if s.contains("${") => {
+                " (an interpolation with a custom resolver, which the importer cannot evaluate)"
+            }
+            _ => "",
+        };
+        Error::config(format!(
+            "{}.{key} should be {want}, found {found}{hint}",
+            self.path
+        ))
+    }
+    fn usize_opt(&self, key: &str) -> Result<Option<usize>> {
+        match self.raw(key) {
+            None => Ok(None),
+            Some(v) => v
+                .as_u64()
+                .map(|u| Some(u as usize))
+                .ok_or_else(|| self.bad(key, "a non-negative integer", v)),
+        }
+    }
+    fn usize_req(&self, key: &str) -> Result<usize> {
+        self.usize_opt(key)?
+            .ok_or_else(|| Error::config(format!("{}.{key} is missing", self.path)))
+    }
+    fn usize_or(&self, key: &str, d: usize) -> Result<usize> {
+        Ok(self.usize_opt(key)?.unwrap_or(d))
+    }
+    fn f64_or(&self, key: &str, d: f64) -> Result<f64> {
+        match self.raw(key) {
+            None => Ok(d),
+            Some(v) => v.as_f64().ok_or_else(|| self.bad(key, "a number", v)),
+        }
+    }
+    fn bool_or(&self, key: &str, d: bool) -> Result<bool> {
+        match self.raw(key) {
+            None => Ok(d),
+            Some(v) => v.as_bool().ok_or_else(|| self.bad(key, "true or false", v)),
+        }
+    }
+    fn str_opt(&self, key: &str) -> Result<Option<&'a str>> {
+        match self.raw(key) {
+            None => Ok(None),
+            Some(v) => v
+                .as_str()
+                .map(Some)
+                .ok_or_else(|| self.bad(key, "a string", v)),
+        }
+    }
+    fn usize_list(&self, key: &str) -> Result<Option<Vec<usize>>> {
+        match self.raw(key) {
+            None => Ok(None),
+            Some(Json::Array(a)) => a
+                .iter()
+                .map(|x| x.as_u64().map(|u| u as usize))
+                .collect::<Option<Vec<_>>>()
+                .map(Some)
+                .ok_or_else(|| self.bad(key, "a list of integers", &Json::Array(a.clone()))),
+            Some(v) => Err(self.bad(key, "a list of integers", v)),
+        }
+    }
+}
+
+/// The last dotted component of a `_target_` (the class name).
+fn class_name(target: &str) -> &str {
+    target.rsplit('.').next().unwrap_or(target)
+}
+
+/// Shape of a required weight, or an error naming it.
+fn shape<'t>(tensors: &'t BTreeMap<String, Tensor>, name: &str) -> Result<&'t [usize]> {
+    tensors
+        .get(name)
+        .map(|t| t.dims())
+        .ok_or_else(|| Error::config(format!("the state_dict has no `{name}`")))
+}
+
+/// Number of `prefix<i>.` groups present (i = 0, 1, ...).
+fn count_indexed(tensors: &BTreeMap<String, Tensor>, prefix: &str) -> usize {
+    (0..)
+        .take_while(|i| {
+            let p = format!("{prefix}{i}.");
+            tensors.keys().any(|k| k.starts_with(&p))
+        })
+        .count()
+}
+
+/// Collects "cfg says X, the weights say Y" disagreements.
+#[derive(Default)]
+struct Checks(Vec<String>);
+
+impl Checks {
+    fn eq(&mut self, what: &str, cfg: usize, weights: usize) {
+        if cfg != weights {
+            self.0.push(format!(
+                "{what}: the cfg says {cfg}, the weights say {weights}"
+            ));
+        }
+    }
+    fn finish(self) -> Result<()> {
+        if self.0.is_empty() {
+            Ok(())
+        } else {
+            Err(Error::config(format!(
+                "the cfg and the weights disagree: {}",
+                self.0.join("; ")
+            )))
+        }
+    }
+}
+
+/// Maps `cfg` (the workspace cfg as JSON) and the kept tensors to our config.
+pub fn policy_config(cfg: &Json, tensors: &BTreeMap<String, Tensor>) -> Result<Mapped> {
+    let root = Section {
+        path: "cfg".into(),
+        v: cfg,
+    };
+    let policy = root.sub("policy")?;
+    let policy_target = policy
+        .str_opt("_target_")?
+        .ok_or_else(|| Error::config("cfg.policy._target_ is missing"))?
+        .to_string();
+    let pclass = class_name(&policy_target);
+    let model = policy.sub("model")?;
+    let model_target = model
+        .str_opt("_target_")?
+        .ok_or_else(|| Error::config("cfg.policy.model._target_ is missing"))?
+        .to_string();
+    let sched = policy.sub("noise_scheduler")?;
+    let scheduler_target = sched
+        .str_opt("_target_")?
+        .ok_or_else(|| Error::config("cfg.policy.noise_scheduler._target_ is missing"))?
+        .to_string();
+
+    // policy-level numbers: the policy section first, then the top level of the cfg
+    let pnum = |key: &str| -> Result<usize> {
+        match policy.usize_opt(key)? {
+            Some(v) => Ok(v),
+            None => root.usize_req(key),
+        }
+    };
+    // booleans likewise (DP's configs set `obs_as_cond` etc. at the top and interpolate them)
+    let pflag = |key: &str, default: bool| -> Result<bool> {
+        match policy.raw(key) {
+            Some(_) => policy.bool_or(key, default),
+            None => root.bool_or(key, default),
+        }
+    };
+    let horizon = pnum("horizon")?;
+    let n_obs_steps = pnum("n_obs_steps")?;
+    let n_action_steps = pnum("n_action_steps")?;
+    let mut notes = vec![];
+
+    let lowdim = match pclass {
+        "DiffusionTransformerLowdimPolicy" | "DiffusionUnetLowdimPolicy" => true,
+        c if c.contains("Image") || c.contains("Hybrid") || c.contains("Video") => {
+            return Err(Error::config(format!(
+                "`{policy_target}` is an image policy: importing its observation encoder \
+                 (`obs_encoder.*`, robomimic / torchvision ResNet) is not supported yet; only the \
+                 lowdim DiffusionTransformerLowdimPolicy and DiffusionUnetLowdimPolicy are"
+            )))
+        }
+        _ => false,
+    };
+    if !lowdim {
+        return Err(Error::config(format!(
+            "policy `{policy_target}` is not supported (supported: \
+             DiffusionTransformerLowdimPolicy, DiffusionUnetLowdimPolicy)"
+        )));
+    }
+    let obs_dim = pnum("obs_dim")?;
+    let action_dim = pnum("action_dim")?;
+    if pflag("pred_action_steps_only", false)? {
+        return Err(Error::config(
+            "cfg.policy.pred_action_steps_only = true (the network predicts only the Ta executed \
+             steps) is not supported: our policies predict the whole horizon",
+        ));
+    }
+
+    let mut checks = Checks::default();
+    let model_cfg = if pclass == "DiffusionTransformerLowdimPolicy" {
+        if !pflag("obs_as_cond", false)? {
+            return Err(Error::config(
+                "cfg.policy.obs_as_cond = false (observations by inpainting into the trajectory) \
+                 is not supported: only obs_as_cond = true",
+            ));
+        }
+        if class_name(&model_target) != "TransformerForDiffusion" {
+            return Err(Error::config(format!(
+                "cfg.policy.model._target_ `{model_target}` is not TransformerForDiffusion"
+            )));
+        }
+        transformer(&model, horizon, n_obs_steps, tensors, &mut checks)?
+    } else {
+        if pflag("obs_as_local_cond", false)? {
+            return Err(Error::config(
+                "cfg.policy.obs_as_local_cond = true is not supported: only obs_as_global_cond",
+            ));
+        }
+        if !pflag("obs_as_global_cond", false)? {
+            return Err(Error::config(
+                "cfg.policy.obs_as_global_cond = false (observations by inpainting into the \
+                 trajectory) is not supported: only obs_as_global_cond = true",
+            ));
+        }
+        if class_name(&model_target) != "ConditionalUnet1D" {
+            return Err(Error::config(format!(
+                "cfg.policy.model._target_ `{model_target}` is not ConditionalUnet1D"
+            )));
+        }
+        if !pflag("oa_step_convention", false)? {
+            notes.push(format!(
+                "cfg.policy.oa_step_convention is false: diffusion_policy executes predicted \
+                 steps [To, To+Ta) = [{n_obs_steps}, {}); this checkpoint executes \
+                 [To-1, To-1+Ta) like the other policies (action_pred is unaffected).",
+                n_obs_steps + n_action_steps
+            ));
+        }
+        unet(&model, n_obs_steps, obs_dim, tensors, &mut checks)?
+    };
+
+    // the network's ends must match the policy's dims
+    match &model_cfg {
+        ModelConfig::DpTransformer(c) => {
+            checks.eq(
+                "policy.model.input_dim vs policy.action_dim",
+                action_dim,
+                c.input_dim,
+            );
+            checks.eq(
+                "policy.model.output_dim vs policy.action_dim",
+                action_dim,
+                c.output_dim,
+            );
+            checks.eq(
+                "policy.model.cond_dim vs policy.obs_dim",
+                obs_dim,
+                c.cond_dim,
+            );
+            checks.eq("policy.model.horizon vs policy.horizon", horizon, c.horizon);
+        }
+        ModelConfig::DpUnet(c) => {
+            checks.eq(
+                "policy.model.input_dim vs policy.action_dim",
+                action_dim,
+                c.input_dim,
+            );
+        }
+        _ => {}
+    }
+    for (key, dim) in [("obs", obs_dim), ("action", action_dim)] {
+        for part in ["scale", "offset"] {
+            let name = format!("normalizer.params_dict.{key}.{part}");
+            match tensors.get(&name) {
+                Some(t) => checks.eq(&format!("size of `{name}`"), dim, t.elem_count()),
+                None => {
+                    return Err(Error::config(format!(
+                        "the state_dict has no `{name}` (was the normalizer never fitted?)"
+                    )))
+                }
+            }
+        }
+    }
+    checks.finish()?;
+
+    let (schedule, sampler) = scheduler(&sched, &scheduler_target, &policy)?;
+    let task = root
+        .str_opt("task_name")?
+        .map(str::to_string)
+        .or_else(|| {
+            root.sub("task")
+                .ok()
+                .and_then(|t| t.str_opt("name").ok().flatten().map(str::to_string))
+        })
+        .unwrap_or_default();
+    let config = PolicyConfig {
+        model: model_cfg,
+        schedule,
+        sampler,
+        horizon,
+        n_obs_steps,
+        n_action_steps,
+        action_dim,
+        obs: ObsSpec {
+            cameras: vec![],
+            low_dim: vec![LowDimSpec {
+                name: "obs".into(),
+                dim: obs_dim,
+            }],
+            vision: None,
+        },
+        task,
+    };
+    config.validate()?;
+    check_weights(&config, tensors)?;
+    Ok(Mapped {
+        config,
+        policy_target,
+        model_target,
+        scheduler_target,
+        notes,
+    })
+}
+
+fn transformer(
+    m: &Section,
+    horizon: usize,
+    n_obs_steps: usize,
+    tensors: &BTreeMap<String, Tensor>,
+    checks: &mut Checks,
+) -> Result<ModelConfig> {
+    // defaults of TransformerForDiffusion.__init__
+    let c = dp_transformer::Config {
+        input_dim: m.usize_req("input_dim")?,
+        output_dim: m.usize_req("output_dim")?,
+        horizon: m.usize_or("horizon", horizon)?,
+        n_obs_steps: m.usize_or("n_obs_steps", n_obs_steps)?,
+        cond_dim: m.usize_or("cond_dim", 0)?,
+        n_layer: m.usize_or("n_layer", 12)?,
+        n_head: m.usize_or("n_head", 12)?,
+        n_emb: m.usize_or("n_emb", 768)?,
+        p_drop_emb: m.f64_or("p_drop_emb", 0.1)?,
+        p_drop_attn: m.f64_or("p_drop_attn", 0.1)?,
+        causal_attn: m.bool_or("causal_attn", false)?,
+        time_as_cond: m.bool_or("time_as_cond", true)?,
+        n_cond_layers: m.usize_or("n_cond_layers", 0)?,
+    };
+    if !m.bool_or("obs_as_cond", true)? || c.cond_dim == 0 {
+        return Err(Error::config(
+            "cfg.policy.model has obs_as_cond = false / cond_dim = 0: an unconditioned \
+             (inpainting) transformer is not supported",
+        ));
+    }
+    if c.n_obs_steps != n_obs_steps {
+        checks.eq(
+            "policy.model.n_obs_steps vs policy.n_obs_steps",
+            n_obs_steps,
+            c.n_obs_steps,
+        );
+    }
+    if c.n_head == 0 || c.n_emb % c.n_head != 0 {
+        return Err(Error::config(format!(
+            "cfg.policy.model.n_emb ({}) is not divisible by n_head ({})",
+            c.n_emb, c.n_head
+        )));
+    }
+    let w = shape(tensors, "model.input_emb.weight")?;
+    checks.eq("n_emb (model.input_emb.weight rows)", c.n_emb, w[0]);
+    checks.eq(
+        "input_dim (model.input_emb.weight columns)",
+        c.input_dim,
+        *w.last().unwrap_or(&0),
+    );
+    let w = shape(tensors, "model.head.weight")?;
+    checks.eq("output_dim (model.head.weight rows)", c.output_dim, w[0]);
+    let w = shape(tensors, "model.cond_obs_emb.weight")?;
+    checks.eq(
+        "cond_dim (model.cond_obs_emb.weight columns)",
+        c.cond_dim,
+        *w.last().unwrap_or(&0),
+    );
+    let t_tokens = c.horizon + usize::from(!c.time_as_cond);
+    let w = shape(tensors, "model.pos_emb")?;
+    checks.eq(
+        "horizon (model.pos_emb tokens)",
+        t_tokens,
+        *w.get(1).unwrap_or(&0),
+    );
+    let t_cond = 1 + c.n_obs_steps - usize::from(!c.time_as_cond);
+    let w = shape(tensors, "model.cond_pos_emb")?;
+    checks.eq(
+        "1 + n_obs_steps (model.cond_pos_emb tokens)",
+        t_cond,
+        *w.get(1).unwrap_or(&0),
+    );
+    checks.eq(
+        "n_layer (model.decoder.layers.*)",
+        c.n_layer,
+        count_indexed(tensors, "model.decoder.layers."),
+    );
+    let enc_layers = count_indexed(tensors, "model.encoder.layers.");
+    checks.eq(
+        "n_cond_layers (model.encoder.layers.*)",
+        c.n_cond_layers,
+        enc_layers,
+    );
+    Ok(ModelConfig::DpTransformer(c))
+}
+
+fn unet(
+    m: &Section,
+    n_obs_steps: usize,
+    obs_dim: usize,
+    tensors: &BTreeMap<String, Tensor>,
+    checks: &mut Checks,
+) -> Result<ModelConfig> {
+    // defaults of ConditionalUnet1D.__init__
+    let c = dp_unet::Config {
+        input_dim: m.usize_req("input_dim")?,
+        local_cond_dim: m.usize_or("local_cond_dim", 0)?,
+        global_cond_dim: m.usize_or("global_cond_dim", 0)?,
+        n_obs_steps,
+        diffusion_step_embed_dim: m.usize_or("diffusion_step_embed_dim", 256)?,
+        down_dims: m
+            .usize_list("down_dims")?
+            .unwrap_or_else(|| vec![256, 512, 1024]),
+        kernel_size: m.usize_or("kernel_size", 3)?,
+        n_groups: m.usize_or("n_groups", 8)?,
+        cond_predict_scale: m.bool_or("cond_predict_scale", false)?,
+    };
+    if c.local_cond_dim != 0 {
+        return Err(Error::config(
+            "cfg.policy.model.local_cond_dim is set: local conditioning is not supported",
+        ));
+    }
+    if c.down_dims.is_empty() {
+        return Err(Error::config("cfg.policy.model.down_dims is empty"));
+    }
+    checks.eq(
+        "policy.model.global_cond_dim vs obs_dim * n_obs_steps",
+        obs_dim * n_obs_steps,
+        c.global_cond_dim,
+    );
+    let d = c.diffusion_step_embed_dim;
+    let w = shape(tensors, "model.diffusion_step_encoder.1.weight")?;
+    checks.eq(
+        "diffusion_step_embed_dim (model.diffusion_step_encoder.1)",
+        d,
+        *w.get(1).unwrap_or(&0),
+    );
+    checks.eq(
+        "number of down_dims (model.down_modules.*)",
+        c.down_dims.len(),
+        count_indexed(tensors, "model.down_modules."),
+    );
+    let mut c_in = c.input_dim;
+    for (i, &dd) in c.down_dims.iter().enumerate() {
+        let name = format!("model.down_modules.{i}.0.blocks.0.block.0.weight");
+        let Ok(w) = shape(tensors, &name) else { break };
+        checks.eq(&format!("down_dims[{i}] ({name})"), dd, w[0]);
+        checks.eq(
+            &format!("input channels of {name}"),
+            c_in,
+            *w.get(1).unwrap_or(&0),
+        );
+        checks.eq(
+            &format!("kernel_size ({name})"),
+            c.kernel_size,
+            *w.get(2).unwrap_or(&0),
+        );
+        c_in = dd;
+    }
+    let w = shape(tensors, "model.down_modules.0.0.cond_encoder.1.weight")?;
+    checks.eq(
+        "diffusion_step_embed_dim + global_cond_dim (FiLM input)",
+        d + c.global_cond_dim,
+        *w.get(1).unwrap_or(&0),
+    );
+    let film = c.down_dims[0] * if c.cond_predict_scale { 2 } else { 1 };
+    checks.eq("FiLM outputs (cond_predict_scale doubles them)", film, w[0]);
+    Ok(ModelConfig::DpUnet(c))
+}
+
+fn scheduler(s: &Section, target: &str, policy: &Section) -> Result<(ScheduleConfig, SamplerSpec)> {
+    let kind = match class_name(target) {
+        "DDPMScheduler" => SamplerKind::Ddpm,
+        "DDIMScheduler" => SamplerKind::Ddim,
+        "DPMSolverMultistepScheduler" => SamplerKind::Dpmpp,
+        other => {
+            return Err(Error::config(format!(
+                "noise scheduler `{other}` is not supported (DDPMScheduler, DDIMScheduler, \
+                 DPMSolverMultistepScheduler are)"
+            )))
+        }
+    };
+    let beta_schedule = match s.str_opt("beta_schedule")?.unwrap_or("linear") {
+        "linear" => BetaSchedule::Linear,
+        "scaled_linear" => BetaSchedule::ScaledLinear,
+        "squaredcos_cap_v2" => BetaSchedule::SquaredcosCapV2,
+        other => {
+            return Err(Error::config(format!(
+                "cfg.policy.noise_scheduler.beta_schedule `{other}` is not supported"
+            )))
+        }
+    };
+    let prediction_type = match s.str_opt("prediction_type")?.unwrap_or("epsilon") {
+        "epsilon" => PredictionType::Epsilon,
+        "sample" => PredictionType::Sample,
+        other => {
+            return Err(Error::config(format!(
+                "cfg.policy.noise_scheduler.prediction_type `{other}` is not supported (epsilon, sample)"
+            )))
+        }
+    };
+    if kind == SamplerKind::Ddpm {
+        let v = s.str_opt("variance_type")?.unwrap_or("fixed_small");
+        if v != "fixed_small" {
+            return Err(Error::config(format!(
+                "cfg.policy.noise_scheduler.variance_type `{v}` is not supported (fixed_small)"
+            )));
+        }
+    }
+    if s.bool_or("thresholding", false)? {
+        return Err(Error::config(
+            "cfg.policy.noise_scheduler.thresholding = true is not supported",
+        ));
+    }
+    if s.raw("trained_betas").is_some() {
+        return Err(Error::config(
+            "cfg.policy.noise_scheduler.trained_betas is not supported",
+        ));
+    }
+    let timestep_spacing = match s.str_opt("timestep_spacing")? {
+        None => TimestepSpacing::Leading,
+        Some(t) => t.parse()?,
+    };
+    let schedule = ScheduleConfig {
+        num_train_timesteps: s.usize_or("num_train_timesteps", 1000)?,
+        beta_start: s.f64_or("beta_start", 1e-4)?,
+        beta_end: s.f64_or("beta_end", 0.02)?,
+        beta_schedule,
+        clip_sample: s.bool_or("clip_sample", true)?,
+        clip_sample_range: s.f64_or("clip_sample_range", 1.0)?,
+        prediction_type,
+        set_alpha_to_one: s.bool_or("set_alpha_to_one", true)?,
+        steps_offset: s.usize_or("steps_offset", 0)?,
+    };
+    let sampler = SamplerSpec {
+        kind,
+        num_inference_steps: policy
+            .usize_or("num_inference_steps", schedule.num_train_timesteps)?,
+        timestep_spacing,
+        eta: policy.f64_or("eta", 0.0)?,
+    };
+    Ok((schedule, sampler))
+}
+
+/// Builds the network from the weights and fails listing every missing / unexpected / misshapen
+/// weight, so an imported file always loads.
+fn check_weights(config: &PolicyConfig, tensors: &BTreeMap<String, Tensor>) -> Result<()> {
+    let map = tensors
+        .iter()
+        .filter(|(k, _)| k.starts_with("model."))
+        .map(|(k, t)| (k.clone(), t.clone()))
+        .collect();
+    let strict = crate::checkpoint::StrictWeights::new(map);
+    let vb = crate::checkpoint::strict_var_builder(&strict, &candle_core::Device::Cpu);
+    config.model.build(vb.pp("model"))?;
+    strict
+        .finish(&["model."])
+        .map_err(|e| Error::config(format!("the weights do not fit the mapped config: {e}")))
+}

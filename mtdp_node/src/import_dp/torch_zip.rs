@@ -1,0 +1,277 @@
+//! The `torch.save` zip container: `<name>/data.pkl` (the pickled payload), `<name>/data/<key>`
+//! (the raw storages) and `<name>/byteorder`; tensors are rebuilt from their
+//! `_rebuild_tensor_v2(storage, offset, size, stride, ...)` records without running anything.
+
+use std::cell::RefCell;
+use std::io::{Cursor, Read};
+
+use candle_core::{DType, Device, Tensor};
+
+use super::pickle::{Node, Pickle, Value};
+
+/// An opened `torch.save` archive with its payload decoded.
+pub struct TorchArchive {
+    /// The folder inside the zip that holds `data.pkl` (e.g. `archive/`).
+    prefix: String,
+    /// Storages are read on demand, so optimizer state and unused state_dicts cost nothing.
+    zip: RefCell<zip::ZipArchive<Cursor<Vec<u8>>>>,
+    pub pickle: Pickle,
+}
+
+fn read_entry(zip: &mut zip::ZipArchive<Cursor<Vec<u8>>>, name: &str) -> Result<Vec<u8>, String> {
+    let mut f = zip
+        .by_name(name)
+        .map_err(|e| format!("cannot open `{name}` in the zip (truncated file?): {e}"))?;
+    if f.size() > MAX_PICKLE && name.ends_with(".pkl") {
+        return Err(format!(
+            "`{name}` is implausibly large ({} bytes)",
+            f.size()
+        ));
+    }
+    let mut buf = Vec::with_capacity(f.size().min(1 << 28) as usize);
+    f.read_to_end(&mut buf)
+        .map_err(|e| format!("cannot read `{name}` (truncated file?): {e}"))?;
+    Ok(buf)
+}
+
+/// Largest `data.pkl` accepted (the pickle of a huge model is still only megabytes).
+const MAX_PICKLE: u64 = 1 << 30;
+
+impl TorchArchive {
+    /// Reads the archive fully into memory. Errors are plain messages; the caller adds the path.
+    pub fn read(bytes: Vec<u8>) -> Result<Self, String> {
+        let mut zip = zip::ZipArchive::new(Cursor::new(bytes)).map_err(|e| {
+            format!("not a torch.save zip archive ({e}); is the file truncated, or a legacy (pre-1.6) torch checkpoint?")
+        })?;
+        let names: Vec<String> = zip
+            .file_names()
+            .map(|n| n.map(|n| n.into_owned()))
+            .collect::<Result<_, _>>()
+            .map_err(|e| format!("unreadable zip entry name: {e}"))?;
+        let pkl = names
+            .iter()
+            .filter(|n| n.ends_with("data.pkl"))
+            .min_by_key(|n| n.len())
+            .ok_or("the zip has no `data.pkl`: not a torch.save checkpoint")?
+            .clone();
+        let prefix = pkl.trim_end_matches("data.pkl").to_string();
+        if let Some(bo) = names.iter().find(|n| **n == format!("{prefix}byteorder")) {
+            let b = read_entry(&mut zip, bo)?;
+            if b.trim_ascii() != b"little" {
+                return Err(format!(
+                    "storages are `{}`-endian; only little-endian checkpoints are supported",
+                    String::from_utf8_lossy(&b)
+                ));
+            }
+        }
+        let data = read_entry(&mut zip, &pkl)?;
+        let pickle = Pickle::parse(&data).map_err(|e| format!("`{pkl}`: {e}"))?;
+        Ok(Self {
+            prefix,
+            zip: RefCell::new(zip),
+            pickle,
+        })
+    }
+
+    /// Whether `v` is a pickled tensor record.
+    pub fn is_tensor(&self, v: &Value) -> bool {
+        matches!(
+            self.pickle.class_of(v),
+            Some((
+                "torch._utils",
+                "_rebuild_tensor_v2"
+                    | "_rebuild_tensor"
+                    | "_rebuild_parameter"
+                    | "_rebuild_parameter_with_state"
+            )) | Some(("torch._tensor", "_rebuild_from_type_v2"))
+        )
+    }
+
+    /// Rebuilds the tensor `v` describes (floating storages become f32).
+    pub fn tensor(&self, v: &Value) -> Result<Tensor, String> {
+        let pk = &self.pickle;
+        let Some(Node::Object { callable, args, .. }) = pk.node(v) else {
+            return Err("not a tensor record".into());
+        };
+        let Value::Global { module, name } = callable else {
+            return Err("not a tensor record".into());
+        };
+        let argv = pk
+            .seq(args)
+            .ok_or("tensor record without an argument tuple")?;
+        match (module.as_str(), name.as_str()) {
+            ("torch._utils", "_rebuild_parameter" | "_rebuild_parameter_with_state") => {
+                self.tensor(argv.first().ok_or("empty _rebuild_parameter")?)
+            }
+            ("torch._tensor", "_rebuild_from_type_v2") => {
+                // (func, new_type, args, state): rebuild func(*args)
+                let inner_args = argv.get(2).ok_or("short _rebuild_from_type_v2")?;
+                let inner = pk.seq(inner_args).ok_or("bad _rebuild_from_type_v2 args")?;
+                self.rebuild_v2(inner)
+            }
+            ("torch._utils", "_rebuild_tensor_v2" | "_rebuild_tensor") => self.rebuild_v2(argv),
+            (m, n) => Err(format!("`{m}.{n}` is not a tensor constructor")),
+        }
+    }
+
+    /// `(storage, storage_offset, size, stride, ...)`.
+    fn rebuild_v2(&self, argv: &[Value]) -> Result<Tensor, String> {
+        let pk = &self.pickle;
+        let [storage, offset, size, stride, ..] = argv else {
+            return Err("short _rebuild_tensor_v2 arguments".into());
+        };
+        let Some(Node::Persistent(pid)) = pk.node(storage) else {
+            return Err("tensor storage is not a persistent reference".into());
+        };
+        // ('storage', storage_type, key, location, numel)
+        let pid = pk.seq(pid).ok_or("bad storage reference")?;
+        let (stype, key) = match pid {
+            [Value::Str(tag), stype, Value::Str(key), ..] if tag == "storage" => (stype, key),
+            _ => return Err("bad storage reference".into()),
+        };
+        let stype_name = match stype {
+            Value::Global { name, .. } => name.clone(),
+            // new-style: the storage type is `torch.UntypedStorage` and dtype comes separately
+            other => format!("{other:?}"),
+        };
+        let (dtype, elem) = match stype_name.as_str() {
+            "FloatStorage" => (DType::F32, 4),
+            "DoubleStorage" => (DType::F64, 8),
+            "HalfStorage" => (DType::F16, 2),
+            "BFloat16Storage" => (DType::BF16, 2),
+            "LongStorage" => (DType::I64, 8),
+            "ByteStorage" | "BoolStorage" => (DType::U8, 1),
+            other => return Err(format!("unsupported storage type `{other}`")),
+        };
+        let as_usize = |v: &Value| match v {
+            Value::Int(i) if *i >= 0 => Ok(*i as usize),
+            other => Err(format!("expected a non-negative integer, found {other:?}")),
+        };
+        let offset = as_usize(offset)?;
+        let size: Vec<usize> = pk
+            .seq(size)
+            .ok_or("tensor size is not a tuple")?
+            .iter()
+            .map(as_usize)
+            .collect::<Result<_, _>>()?;
+        let stride: Vec<usize> = pk
+            .seq(stride)
+            .ok_or("tensor stride is not a tuple")?
+            .iter()
+            .map(as_usize)
+            .collect::<Result<_, _>>()?;
+        if size.len() != stride.len() {
+            return Err("tensor size and stride differ in rank".into());
+        }
+        let name = format!("{}data/{key}", self.prefix);
+        let data = read_entry(&mut self.zip.borrow_mut(), &name)?;
+        let numel: usize = size.iter().product();
+        let mut out = Vec::with_capacity(numel * elem);
+        if numel > 0 {
+            let last: usize = offset
+                + size
+                    .iter()
+                    .zip(&stride)
+                    .map(|(s, st)| (s - 1) * st)
+                    .sum::<usize>();
+            if (last + 1) * elem > data.len() {
+                return Err(format!(
+                    "storage `{key}` holds {} bytes, the tensor {size:?} needs {}",
+                    data.len(),
+                    (last + 1) * elem
+                ));
+            }
+            let contiguous = size
+                .iter()
+                .zip(&stride)
+                .rev()
+                .try_fold(1usize, |want, (s, st)| {
+                    (*s == 1 || *st == want).then_some(want * s)
+                })
+                .is_some();
+            if contiguous {
+                out.extend_from_slice(&data[offset * elem..(offset + numel) * elem]);
+                return finish(&out, dtype, &size);
+            }
+            // walk the strided view in row-major order
+            let mut idx = vec![0usize; size.len()];
+            for _ in 0..numel {
+                let at = offset + idx.iter().zip(&stride).map(|(i, s)| i * s).sum::<usize>();
+                out.extend_from_slice(&data[at * elem..(at + 1) * elem]);
+                for d in (0..idx.len()).rev() {
+                    idx[d] += 1;
+                    if idx[d] < size[d] {
+                        break;
+                    }
+                    idx[d] = 0;
+                }
+            }
+        }
+        finish(&out, dtype, &size)
+    }
+}
+
+fn finish(raw: &[u8], dtype: DType, size: &[usize]) -> Result<Tensor, String> {
+    let t = Tensor::from_raw_buffer(raw, dtype, size, &Device::Cpu)
+        .map_err(|e| format!("cannot build tensor: {e}"))?;
+    if dtype.is_float() && dtype != DType::F32 {
+        t.to_dtype(DType::F32).map_err(|e| e.to_string())
+    } else {
+        Ok(t)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::io::Write;
+
+    /// A torch.save-like zip holding one tensor record with the given size / stride / offset.
+    fn archive(offset: u8, size: (u8, u8), stride: (u8, u8), storage: &[f32]) -> Vec<u8> {
+        let mut p: Vec<u8> = b"\x80\x02ctorch._utils\n_rebuild_tensor_v2\n(".to_vec();
+        p.extend_from_slice(b"(X\x07\x00\x00\x00storagectorch\nFloatStorage\nX\x01\x00\x00\x000");
+        p.extend_from_slice(b"X\x03\x00\x00\x00cpuK");
+        p.push(storage.len() as u8);
+        p.extend_from_slice(b"tQK");
+        p.push(offset);
+        p.extend_from_slice(&[
+            b'K', size.0, b'K', size.1, 0x86, b'K', stride.0, b'K', stride.1, 0x86,
+        ]);
+        p.extend_from_slice(b"\x89ccollections\nOrderedDict\n)RtR.");
+        let mut z = zip::ZipWriter::new(Cursor::new(Vec::new()));
+        let o = zip::write::SimpleFileOptions::default()
+            .compression_method(zip::CompressionMethod::Stored);
+        z.start_file("archive/data.pkl", o).unwrap();
+        z.write_all(&p).unwrap();
+        z.start_file("archive/byteorder", o).unwrap();
+        z.write_all(b"little").unwrap();
+        z.start_file("archive/data/0", o).unwrap();
+        for v in storage {
+            z.write_all(&v.to_le_bytes()).unwrap();
+        }
+        z.finish().unwrap().into_inner()
+    }
+
+    #[test]
+    fn strided_and_offset_views_are_rebuilt() {
+        let data: Vec<f32> = (0..7).map(|i| i as f32).collect();
+        // a transposed (2, 3) view: element [i][j] = storage[i + 2 j]
+        let a = TorchArchive::read(archive(0, (2, 3), (1, 2), &data)).unwrap();
+        assert!(a.is_tensor(&a.pickle.root));
+        let t = a.tensor(&a.pickle.root).unwrap();
+        assert_eq!(
+            t.to_vec2::<f32>().unwrap(),
+            vec![vec![0., 2., 4.], vec![1., 3., 5.]]
+        );
+        // contiguous with an offset
+        let a = TorchArchive::read(archive(1, (2, 3), (3, 1), &data)).unwrap();
+        let t = a.tensor(&a.pickle.root).unwrap();
+        assert_eq!(
+            t.to_vec2::<f32>().unwrap(),
+            vec![vec![1., 2., 3.], vec![4., 5., 6.]]
+        );
+        // a view reaching past its storage is refused, not read out of bounds
+        let a = TorchArchive::read(archive(2, (2, 3), (3, 1), &data)).unwrap();
+        assert!(a.tensor(&a.pickle.root).unwrap_err().contains("needs"));
+    }
+}
