@@ -227,21 +227,32 @@ fn imported_policies_reproduce_the_reference_predictions() {
             init_noise: Some(exp["init_noise"].clone()),
         };
         let chunk = policy.predict(&obs, &opts).unwrap();
-        for (key, got) in [
-            ("action_pred", &chunk.action_pred),
-            ("action", &chunk.action),
-        ] {
-            let want = &exp[key];
-            assert_eq!(got.dims(), want.dims(), "{name} {key}");
-            let err = (got - want)
+        let max_err = |a: &Tensor, b: &Tensor| {
+            assert_eq!(a.dims(), b.dims(), "{name}");
+            (a - b)
                 .unwrap()
                 .abs()
                 .unwrap()
-                .max_all()
+                .flatten_all()
+                .unwrap()
+                .max(0)
                 .unwrap()
                 .to_scalar::<f32>()
-                .unwrap();
-            assert!(err < 1e-2, "{name} {key}: max abs error {err}");
+                .unwrap()
+        };
+        let err = max_err(&chunk.action_pred, &exp["action_pred"]);
+        assert!(err < 1e-2, "{name} action_pred: max abs error {err}");
+        let (to, ta) = (policy.config().n_obs_steps, policy.config().n_action_steps);
+        if name.contains("unet") {
+            // The reference UNet lowdim policy (oa_step_convention = false) executes steps
+            // [To, To+Ta): the fixture's `action` is that slice (verified in the oracle test).
+            // Our config always executes [To-1, To-1+Ta) (see the import's `dp.note`).
+            let ours = exp["action_pred"].narrow(1, to - 1, ta).unwrap();
+            let err = max_err(&chunk.action, &ours);
+            assert!(err < 1e-2, "{name} action: max abs error {err}");
+        } else {
+            let err = max_err(&chunk.action, &exp["action"]);
+            assert!(err < 1e-2, "{name} action: max abs error {err}");
         }
     }
 }
@@ -323,4 +334,111 @@ fn cfg_weight_disagreements_and_unsupported_policies_are_named() {
     let e =
         map_edited(|c| c["policy"]["noise_scheduler"]["prediction_type"] = "v_prediction".into());
     assert!(e.contains("v_prediction"), "{e}");
+}
+
+/// diffusers' `DDIMScheduler` with diffusion_policy's settings (squaredcos_cap_v2, 100 train
+/// steps, clip_sample, set_alpha_to_one, eta 0, leading spacing), written out here as a test
+/// oracle: it checks the imported weights and normalizer end to end without the library's
+/// sampler and policy.
+fn reference_ddim(
+    model: &dyn mtdp::model::NoiseModel,
+    cond: &Tensor,
+    init: &Tensor,
+    steps: usize,
+) -> Tensor {
+    let t_train = 100usize;
+    let abar = |t: f64| {
+        ((t + 0.008) / 1.008 * std::f64::consts::FRAC_PI_2)
+            .cos()
+            .powi(2)
+    };
+    let mut ac = Vec::with_capacity(t_train);
+    let mut prod = 1.0f64;
+    for i in 0..t_train {
+        let beta = (1.0 - abar((i + 1) as f64 / t_train as f64) / abar(i as f64 / t_train as f64))
+            .min(0.999);
+        prod *= 1.0 - beta;
+        ac.push(prod);
+    }
+    let ratio = t_train / steps;
+    let mut x = init.clone();
+    for k in (0..steps).rev() {
+        let t = k * ratio;
+        let a_t = ac[t];
+        let a_prev = if t >= ratio { ac[t - ratio] } else { 1.0 };
+        let ts = Tensor::new(&[t as f32], &Device::Cpu).unwrap();
+        let eps = model.forward(&x, &ts, Some(cond)).unwrap();
+        let x0 = ((&x - (&eps * (1.0 - a_t).sqrt()).unwrap()).unwrap() / a_t.sqrt())
+            .unwrap()
+            .clamp(-1f32, 1f32)
+            .unwrap();
+        x = ((x0 * a_prev.sqrt()).unwrap() + (eps * (1.0 - a_prev).sqrt()).unwrap()).unwrap();
+    }
+    x
+}
+
+#[test]
+fn imported_weights_reproduce_the_reference_with_an_oracle_sampler() {
+    for name in ["dp_transformer_lowdim_pusht", "dp_unet_lowdim_pusht"] {
+        let (cfg, tensors, _) = import_dp_checkpoint(&fixture(&format!("{name}.ckpt"))).unwrap();
+        let exp = candle_core::safetensors::load(
+            fixture(&format!("{name}.expected.safetensors")),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let map: HashMap<String, Tensor> = tensors.clone().into_iter().collect();
+        let strict = StrictWeights::new(map);
+        let model = cfg
+            .model
+            .build(strict_var_builder(&strict, &Device::Cpu).pp("model"))
+            .unwrap();
+        let p = |k: &str| tensors[&format!("normalizer.params_dict.{k}")].clone();
+        let (os, oo, a_s, ao) = (
+            p("obs.scale"),
+            p("obs.offset"),
+            p("action.scale"),
+            p("action.offset"),
+        );
+        let to = cfg.n_obs_steps;
+        let nobs = exp["obs"]
+            .broadcast_mul(&os)
+            .unwrap()
+            .broadcast_add(&oo)
+            .unwrap()
+            .narrow(1, 0, to)
+            .unwrap();
+        let naction = reference_ddim(model.as_ref(), &nobs, &exp["init_noise"], 10);
+        let action_pred = naction
+            .broadcast_sub(&ao)
+            .unwrap()
+            .broadcast_div(&a_s)
+            .unwrap();
+        let err = (&action_pred - &exp["action_pred"])
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        eprintln!("{name}: max |action_pred - reference| = {err:e}");
+        assert!(err < 1e-2, "{name}: max abs error {err}");
+        // the reference UNet lowdim policy runs with oa_step_convention = false: its executed
+        // actions start at To, the transformer's at To - 1 (the README's info says To - 1 for both)
+        let start = if name.contains("unet") { to } else { to - 1 };
+        let action = action_pred.narrow(1, start, cfg.n_action_steps).unwrap();
+        let err_a = (&action - &exp["action"])
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(err_a < 1e-2, "{name}: action max abs error {err_a}");
+    }
 }
