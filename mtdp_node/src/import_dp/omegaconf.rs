@@ -15,19 +15,34 @@ use super::pickle::{Node, Pickle, Value};
 
 /// Deeper nesting than this is treated as corrupt.
 const MAX_DEPTH: usize = 256;
+/// More visited values than this (shared sub-trees are visited once per reference) is corrupt.
+const MAX_VISITS: usize = 10_000_000;
+
+/// Walk state: the references on the current path (cycle detection) and a visit count.
+struct Walk {
+    on_path: HashSet<usize>,
+    visits: usize,
+}
 
 /// Converts the pickled value `v` (an OmegaConf container or plain data) to JSON.
 pub fn to_json(pk: &Pickle, v: &Value) -> Result<Json, String> {
-    let mut active = HashSet::new();
+    let mut active = Walk {
+        on_path: HashSet::new(),
+        visits: 0,
+    };
     let raw = walk(pk, v, 0, &mut active)?;
     let mut out = raw.clone();
     resolve_all(&raw, &mut out, &mut vec![])?;
     Ok(out)
 }
 
-fn walk(pk: &Pickle, v: &Value, depth: usize, active: &mut HashSet<usize>) -> Result<Json, String> {
+fn walk(pk: &Pickle, v: &Value, depth: usize, active: &mut Walk) -> Result<Json, String> {
     if depth > MAX_DEPTH {
         return Err("config nested too deeply".into());
+    }
+    active.visits += 1;
+    if active.visits > MAX_VISITS {
+        return Err("config too large (shared sub-trees referenced too often)".into());
     }
     Ok(match v {
         Value::None => Json::Null,
@@ -41,22 +56,17 @@ fn walk(pk: &Pickle, v: &Value, depth: usize, active: &mut HashSet<usize>) -> Re
         Value::Bytes(b) => Json::String(String::from_utf8_lossy(b).into_owned()),
         Value::Global { module, name } => Json::String(format!("{module}.{name}")),
         Value::Ref(id) => {
-            if !active.insert(*id) {
+            if !active.on_path.insert(*id) {
                 return Ok(Json::Null); // a cycle (e.g. `_parent`): not data
             }
             let r = walk_node(pk, v, depth, active);
-            active.remove(id);
+            active.on_path.remove(id);
             r?
         }
     })
 }
 
-fn walk_node(
-    pk: &Pickle,
-    v: &Value,
-    depth: usize,
-    active: &mut HashSet<usize>,
-) -> Result<Json, String> {
+fn walk_node(pk: &Pickle, v: &Value, depth: usize, active: &mut Walk) -> Result<Json, String> {
     let Some(node) = pk.node(v) else {
         return Err("dangling reference".into());
     };
@@ -102,7 +112,7 @@ fn dict_json(
     pk: &Pickle,
     items: &[(Value, Value)],
     depth: usize,
-    active: &mut HashSet<usize>,
+    active: &mut Walk,
 ) -> Result<Json, String> {
     let mut m = Map::new();
     for (k, val) in items {

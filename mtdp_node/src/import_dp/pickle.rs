@@ -132,6 +132,9 @@ struct Machine<'a> {
     marks: Vec<usize>,
     memo: HashMap<u64, Value>,
     nodes: Vec<Node>,
+    /// Bytes that copies (memo gets, DUP, set()) may still make: a bound on how far a hostile
+    /// stream can amplify itself.
+    copy_budget: usize,
 }
 
 impl<'a> Machine<'a> {
@@ -143,6 +146,7 @@ impl<'a> Machine<'a> {
             marks: vec![],
             memo: HashMap::new(),
             nodes: vec![],
+            copy_budget: data.len().saturating_mul(64).saturating_add(1 << 26),
         }
     }
 
@@ -202,6 +206,25 @@ impl<'a> Machine<'a> {
         }
     }
 
+    fn charge(&mut self, v: &Value) -> Result<(), PickleError> {
+        let cost = match v {
+            Value::Str(s) => s.len(),
+            Value::Bytes(b) | Value::BigInt(b) => b.len(),
+            _ => 1,
+        };
+        self.charge_n(cost)
+    }
+
+    fn charge_n(&mut self, cost: usize) -> Result<(), PickleError> {
+        match self.copy_budget.checked_sub(cost) {
+            Some(left) => {
+                self.copy_budget = left;
+                Ok(())
+            }
+            None => self.err("the stream copies far more data than it holds (corrupt or hostile)"),
+        }
+    }
+
     fn alloc(&mut self, n: Node) -> Result<Value, PickleError> {
         if self.nodes.len() >= MAX_NODES {
             return self.err("too many objects");
@@ -249,6 +272,7 @@ impl<'a> Machine<'a> {
         match self.memo.get(&key) {
             Some(v) => {
                 let v = v.clone();
+                self.charge(&v)?;
                 self.stack.push(v);
                 Ok(())
             }
@@ -299,7 +323,7 @@ impl<'a> Machine<'a> {
         if let Value::Global { module, name } = &callable {
             let argv: Vec<Value> = match &args {
                 Value::Ref(i) => match self.nodes.get(*i) {
-                    Some(Node::Tuple(t)) => t.clone(),
+                    Some(Node::Tuple(t)) => t.iter().take(2).cloned().collect(),
                     _ => vec![],
                 },
                 _ => vec![],
@@ -332,6 +356,7 @@ impl<'a> Machine<'a> {
                         },
                         _ => vec![],
                     };
+                    self.charge_n(items.len())?;
                     return self.alloc(Node::Set(items));
                 }
                 _ => {}
@@ -389,6 +414,7 @@ impl<'a> Machine<'a> {
                 }
                 b'2' => {
                     let v = self.top()?;
+                    self.charge(&v)?;
                     self.stack.push(v);
                 }
                 b'N' => self.stack.push(Value::None),
@@ -678,5 +704,25 @@ mod tests {
             pk.seq(&pk.root).unwrap(),
             &[Value::Int(-2), Value::Float(1.5)]
         );
+    }
+}
+
+#[cfg(test)]
+mod amplification_tests {
+    use super::*;
+
+    #[test]
+    fn a_stream_that_copies_itself_endlessly_is_refused() {
+        // a 1 MB string memoised once, then fetched 10 000 times
+        let mut p = b"\x80\x02(X".to_vec();
+        p.extend_from_slice(&(1u32 << 20).to_le_bytes());
+        p.extend(std::iter::repeat_n(b'a', 1 << 20));
+        p.extend_from_slice(b"q\x00");
+        for _ in 0..10_000 {
+            p.extend_from_slice(b"h\x00");
+        }
+        p.extend_from_slice(b"l.");
+        let e = Pickle::parse(&p).unwrap_err();
+        assert!(e.msg.contains("copies"), "{e}");
     }
 }

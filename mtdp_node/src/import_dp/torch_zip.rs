@@ -19,20 +19,37 @@ pub struct TorchArchive {
 }
 
 fn read_entry(zip: &mut zip::ZipArchive<Cursor<Vec<u8>>>, name: &str) -> Result<Vec<u8>, String> {
-    let mut f = zip
+    let f = zip
         .by_name(name)
         .map_err(|e| format!("cannot open `{name}` in the zip (truncated file?): {e}"))?;
-    if f.size() > MAX_PICKLE && name.ends_with(".pkl") {
+    if f.size() > MAX_PICKLE {
         return Err(format!(
             "`{name}` is implausibly large ({} bytes)",
             f.size()
         ));
     }
-    let mut buf = Vec::with_capacity(f.size().min(1 << 28) as usize);
-    f.read_to_end(&mut buf)
+    drop(f);
+    read_entry_limited(zip, name, MAX_PICKLE)
+}
+
+/// Reads at most `limit` bytes of an entry (a storage is read only as far as its tensor needs).
+fn read_entry_limited(
+    zip: &mut zip::ZipArchive<Cursor<Vec<u8>>>,
+    name: &str,
+    limit: u64,
+) -> Result<Vec<u8>, String> {
+    let f = zip
+        .by_name(name)
+        .map_err(|e| format!("cannot open `{name}` in the zip (truncated file?): {e}"))?;
+    let mut buf = Vec::with_capacity(f.size().min(limit).min(1 << 28) as usize);
+    f.take(limit)
+        .read_to_end(&mut buf)
         .map_err(|e| format!("cannot read `{name}` (truncated file?): {e}"))?;
     Ok(buf)
 }
+
+/// Largest tensor accepted (16 GiB).
+const MAX_TENSOR_BYTES: usize = 1 << 34;
 
 /// Largest `data.pkl` accepted (the pickle of a huge model is still only megabytes).
 const MAX_PICKLE: u64 = 1 << 30;
@@ -163,24 +180,40 @@ impl TorchArchive {
         if size.len() != stride.len() {
             return Err("tensor size and stride differ in rank".into());
         }
+        // bytes the view spans, with overflow checks (sizes come from the file)
+        let overflow = || format!("tensor {size:?} / {stride:?} is too large");
+        let numel = size
+            .iter()
+            .try_fold(1usize, |n, s| n.checked_mul(*s))
+            .ok_or_else(overflow)?;
+        if numel == 0 {
+            return finish(&[], dtype, &size);
+        }
+        let last = size
+            .iter()
+            .zip(&stride)
+            .try_fold(offset, |acc, (s, st)| {
+                (s - 1).checked_mul(*st)?.checked_add(acc)
+            })
+            .ok_or_else(overflow)?;
+        let need = last
+            .checked_add(1)
+            .and_then(|n| n.checked_mul(elem))
+            .ok_or_else(overflow)?;
         let name = format!("{}data/{key}", self.prefix);
-        let data = read_entry(&mut self.zip.borrow_mut(), &name)?;
-        let numel: usize = size.iter().product();
-        let mut out = Vec::with_capacity(numel * elem);
-        if numel > 0 {
-            let last: usize = offset
-                + size
-                    .iter()
-                    .zip(&stride)
-                    .map(|(s, st)| (s - 1) * st)
-                    .sum::<usize>();
-            if (last + 1) * elem > data.len() {
-                return Err(format!(
-                    "storage `{key}` holds {} bytes, the tensor {size:?} needs {}",
-                    data.len(),
-                    (last + 1) * elem
-                ));
-            }
+        let data = read_entry_limited(&mut self.zip.borrow_mut(), &name, need as u64)?;
+        if data.len() < need {
+            return Err(format!(
+                "storage `{key}` holds {} bytes, the tensor {size:?} needs {need} (truncated file?)",
+                data.len()
+            ));
+        }
+        let out_len = numel
+            .checked_mul(elem)
+            .filter(|n| *n <= MAX_TENSOR_BYTES)
+            .ok_or_else(overflow)?;
+        let mut out = Vec::with_capacity(out_len);
+        {
             let contiguous = size
                 .iter()
                 .zip(&stride)
