@@ -227,20 +227,7 @@ fn imported_policies_reproduce_the_reference_predictions() {
             init_noise: Some(exp["init_noise"].clone()),
         };
         let chunk = policy.predict(&obs, &opts).unwrap();
-        let max_err = |a: &Tensor, b: &Tensor| {
-            assert_eq!(a.dims(), b.dims(), "{name}");
-            (a - b)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-        };
-        let err = max_err(&chunk.action_pred, &exp["action_pred"]);
+        let err = max_abs(&chunk.action_pred, &exp["action_pred"]);
         assert!(err < 1e-2, "{name} action_pred: max abs error {err}");
         let (to, ta) = (policy.config().n_obs_steps, policy.config().n_action_steps);
         if name.contains("unet") {
@@ -248,10 +235,10 @@ fn imported_policies_reproduce_the_reference_predictions() {
             // [To, To+Ta): the fixture's `action` is that slice (verified in the oracle test).
             // Our config always executes [To-1, To-1+Ta) (see the import's `dp.note`).
             let ours = exp["action_pred"].narrow(1, to - 1, ta).unwrap();
-            let err = max_err(&chunk.action, &ours);
+            let err = max_abs(&chunk.action, &ours);
             assert!(err < 1e-2, "{name} action: max abs error {err}");
         } else {
-            let err = max_err(&chunk.action, &exp["action"]);
+            let err = max_abs(&chunk.action, &exp["action"]);
             assert!(err < 1e-2, "{name} action: max abs error {err}");
         }
     }
@@ -377,6 +364,47 @@ fn reference_ddim(
     x
 }
 
+fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
+    assert_eq!(a.dims(), b.dims());
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
+/// The library's sampler (`mtdp::diffusion`) over the imported schedule.
+fn library_ddim(
+    model: &dyn mtdp::model::NoiseModel,
+    schedule: &mtdp::diffusion::ScheduleConfig,
+    cond: &Tensor,
+    init: &Tensor,
+    steps: usize,
+) -> Tensor {
+    let sched = mtdp::diffusion::NoiseSchedule::new(schedule).unwrap();
+    let spec = SamplerSpec {
+        kind: SamplerKind::Ddim,
+        num_inference_steps: steps,
+        timestep_spacing: TimestepSpacing::Leading,
+        eta: 0.0,
+    };
+    let mut sampler = mtdp::diffusion::make_sampler(&sched, &spec).unwrap();
+    let ts: Vec<usize> = sampler.timesteps().to_vec();
+    assert_eq!(ts, (0..steps).rev().map(|k| k * 10).collect::<Vec<_>>());
+    let mut x = init.clone();
+    for (i, t) in ts.iter().enumerate() {
+        let tt = Tensor::new(&[*t as f32], &Device::Cpu).unwrap();
+        let eps = model.forward(&x, &tt, Some(cond)).unwrap();
+        x = sampler.step(&eps, i, &x, None).unwrap();
+    }
+    x
+}
+
 #[test]
 fn imported_weights_reproduce_the_reference_with_an_oracle_sampler() {
     for name in ["dp_transformer_lowdim_pusht", "dp_unet_lowdim_pusht"] {
@@ -408,37 +436,24 @@ fn imported_weights_reproduce_the_reference_with_an_oracle_sampler() {
             .narrow(1, 0, to)
             .unwrap();
         let naction = reference_ddim(model.as_ref(), &nobs, &exp["init_noise"], 10);
-        let action_pred = naction
-            .broadcast_sub(&ao)
-            .unwrap()
-            .broadcast_div(&a_s)
-            .unwrap();
-        let err = (&action_pred - &exp["action_pred"])
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let unnorm = |x: Tensor| x.broadcast_sub(&ao).unwrap().broadcast_div(&a_s).unwrap();
+        let action_pred = unnorm(naction);
+        // the library's DDIM over the schedule mapped from the cfg agrees too
+        let lib = library_ddim(model.as_ref(), &cfg.schedule, &nobs, &exp["init_noise"], 10);
+        let err_lib = max_abs(&unnorm(lib), &exp["action_pred"]);
+        eprintln!("{name}: library DDIM max |action_pred - reference| = {err_lib:e}");
+        assert!(
+            err_lib < 1e-2,
+            "{name}: library DDIM max abs error {err_lib}"
+        );
+        let err = max_abs(&action_pred, &exp["action_pred"]);
         eprintln!("{name}: max |action_pred - reference| = {err:e}");
         assert!(err < 1e-2, "{name}: max abs error {err}");
         // the reference UNet lowdim policy runs with oa_step_convention = false: its executed
         // actions start at To, the transformer's at To - 1 (the README's info says To - 1 for both)
         let start = if name.contains("unet") { to } else { to - 1 };
         let action = action_pred.narrow(1, start, cfg.n_action_steps).unwrap();
-        let err_a = (&action - &exp["action"])
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let err_a = max_abs(&action, &exp["action"]);
         assert!(err_a < 1e-2, "{name}: action max abs error {err_a}");
     }
 }
