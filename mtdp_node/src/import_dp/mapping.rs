@@ -174,6 +174,22 @@ pub fn policy_config(cfg: &Json, tensors: &BTreeMap<String, Tensor>) -> Result<M
         .ok_or_else(|| Error::config("cfg.policy._target_ is missing"))?
         .to_string();
     let pclass = class_name(&policy_target);
+    match pclass {
+        "DiffusionTransformerLowdimPolicy" | "DiffusionUnetLowdimPolicy" => {}
+        c if c.contains("Image") || c.contains("Hybrid") || c.contains("Video") => {
+            return Err(Error::config(format!(
+                "`{policy_target}` is an image policy: importing its observation encoder \
+                 (`obs_encoder.*`, robomimic / torchvision ResNet) is not supported yet; only the \
+                 lowdim DiffusionTransformerLowdimPolicy and DiffusionUnetLowdimPolicy are"
+            )))
+        }
+        _ => {
+            return Err(Error::config(format!(
+                "policy `{policy_target}` is not supported (supported: \
+                 DiffusionTransformerLowdimPolicy, DiffusionUnetLowdimPolicy)"
+            )))
+        }
+    }
     let model = policy.sub("model")?;
     let model_target = model
         .str_opt("_target_")?
@@ -204,23 +220,6 @@ pub fn policy_config(cfg: &Json, tensors: &BTreeMap<String, Tensor>) -> Result<M
     let n_action_steps = pnum("n_action_steps")?;
     let mut notes = vec![];
 
-    let lowdim = match pclass {
-        "DiffusionTransformerLowdimPolicy" | "DiffusionUnetLowdimPolicy" => true,
-        c if c.contains("Image") || c.contains("Hybrid") || c.contains("Video") => {
-            return Err(Error::config(format!(
-                "`{policy_target}` is an image policy: importing its observation encoder \
-                 (`obs_encoder.*`, robomimic / torchvision ResNet) is not supported yet; only the \
-                 lowdim DiffusionTransformerLowdimPolicy and DiffusionUnetLowdimPolicy are"
-            )))
-        }
-        _ => false,
-    };
-    if !lowdim {
-        return Err(Error::config(format!(
-            "policy `{policy_target}` is not supported (supported: \
-             DiffusionTransformerLowdimPolicy, DiffusionUnetLowdimPolicy)"
-        )));
-    }
     let obs_dim = pnum("obs_dim")?;
     let action_dim = pnum("action_dim")?;
     if pflag("pred_action_steps_only", false)? {
