@@ -24,3 +24,4 @@ pub mod policy;
 pub mod vision;
 
 pub use error::{Error, Result};
+pub mod ros;

@@ -1,1 +1,101 @@
-fn main() {}
+//! `mtdp_node`: the ROS 2 node serving an MTDP / MUDP / Diffusion Policy checkpoint.
+//!
+//! `mtdp_node --ros-args --params-file config/<file>.yaml [-p name:=value] [-r __ns:=/ns]
+//! [-r __node:=name] [-r /from:=/to]`; `ROS_DOMAIN_ID` selects the domain,
+//! `ROS_LOCALHOST_ONLY=1` (or `ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`) keeps DDS on loopback.
+//! Exit status 2 with one line on stderr naming the argument, file or parameter when the
+//! configuration or the checkpoint is bad; 1 for other start-up failures.
+
+use std::process::ExitCode;
+
+use mtdp::policy::Policy;
+use mtdp::ros::args::parse_args;
+use mtdp::ros::node::{
+    domain_id_from_env, localhost_only_from_env, make_context, start, ObsLayout,
+};
+use mtdp::ros::params::{NodeParams, NAMES};
+use mtdp::ros::policy_predictor::PolicyPredictor;
+
+fn config_error(msg: impl std::fmt::Display) -> ExitCode {
+    eprintln!("mtdp_node: {msg}");
+    ExitCode::from(2)
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("MTDP_LOG").unwrap_or_else(|_| {
+                tracing_subscriber::EnvFilter::new("info,rustdds=warn,ros2_client=warn")
+            }),
+        )
+        .init();
+    let ros = match parse_args(std::env::args().skip(1)) {
+        Ok(a) => a,
+        Err(e) => return config_error(e),
+    };
+    let (name, ns) = ros.node_identity("mtdp_node");
+    let fqn = format!("{}/{name}", ns.trim_end_matches('/'));
+    let raw = match ros.parameters(&fqn) {
+        Ok(r) => r,
+        Err(e) => return config_error(e),
+    };
+    for k in raw.keys().filter(|k| !NAMES.contains(&k.as_str())) {
+        tracing::warn!("ignoring unknown parameter `{k}`");
+    }
+    let mut params = match NodeParams::from_raw(&raw) {
+        Ok(p) => p,
+        Err(e) => return config_error(e),
+    };
+    if !params.checkpoint.is_file() {
+        return config_error(format!(
+            "parameter `checkpoint`: {}: no such file",
+            params.checkpoint.display()
+        ));
+    }
+    let policy = match Policy::load(&params.checkpoint) {
+        Ok(p) => p,
+        Err(e) => return config_error(format!("checkpoint {}: {e}", params.checkpoint.display())),
+    };
+    let cfg = policy.config().clone();
+    let sampler = match params.resolve(&cfg) {
+        Ok(s) => s,
+        Err(e) => return config_error(e),
+    };
+    let domain = match domain_id_from_env() {
+        Ok(d) => d,
+        Err(e) => return config_error(e),
+    };
+    let ctx = match make_context(domain, localhost_only_from_env()) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("mtdp_node: {e:#}");
+            return ExitCode::from(1);
+        }
+    };
+    let ta = params.n_action_steps.unwrap_or(cfg.n_action_steps);
+    let predictor = Box::new(PolicyPredictor::new(policy, sampler, ta));
+    let node = match start(
+        &ctx,
+        &ros,
+        &params,
+        &ObsLayout::from_config(&cfg),
+        predictor,
+    ) {
+        Ok(n) => n,
+        Err(e) => {
+            eprintln!("mtdp_node: {e:#}");
+            return ExitCode::from(1);
+        }
+    };
+    let (tx, rx) = std::sync::mpsc::channel();
+    if let Err(e) = ctrlc::set_handler(move || {
+        let _ = tx.send(());
+    }) {
+        tracing::warn!("no Ctrl-C handler: {e}");
+    }
+    let _ = rx.recv();
+    tracing::info!("{}: shutting down", node.fqn);
+    node.shutdown();
+    ExitCode::SUCCESS
+}

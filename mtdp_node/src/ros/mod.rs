@@ -1,0 +1,16 @@
+//! The ROS 2 node `mtdp_node`: serves a checkpoint in a receding-horizon loop over DDS.
+//!
+//! - [`args`]: the ROS command-line grammar and parameter files;
+//! - [`params`]: the parameter set (names are a contract), validation, declared values;
+//! - [`obs_buffer`]: the last To observation steps, matched by stamp, staleness checks;
+//! - [`worker`]: the inference thread and its schedule, behind the [`worker::ChunkPredictor`]
+//!   trait;
+//! - [`policy_predictor`]: that trait on the real [`crate::policy::Policy`];
+//! - [`node`]: DDS glue (subscriptions, publisher, `~/reset`, `/diagnostics`, rosout).
+
+pub mod args;
+pub mod node;
+pub mod obs_buffer;
+pub mod params;
+pub mod policy_predictor;
+pub mod worker;

@@ -1,0 +1,629 @@
+//! The DDS side of the node: participant, ROS node with its declared parameters, the
+//! subscriptions (convert, check, push into the history; never block), the chunk publisher,
+//! the `~/reset` service, `/diagnostics` and logging to stderr and `/rosout`.
+//!
+//! The math lives elsewhere: conversions in `msg_bridge`, the history in
+//! [`super::obs_buffer`], the schedule and inference in [`super::worker`].
+
+use std::collections::HashMap;
+use std::net::Ipv4Addr;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, Context as _};
+use futures::executor::block_on;
+use parking_lot::Mutex;
+use ros2_client::log::LogLevel;
+use ros2_client::qos::{History, WhenFull};
+use ros2_client::{
+    Context, MessageTypeName, Name, Node, NodeLoggingHandle, NodeName, NodeOptions, QosProfile,
+    RosoutRaw, ServiceMapping, ServiceTypeName,
+};
+use rustdds::DomainParticipantBuilder;
+use serde::de::DeserializeOwned;
+
+use msg_bridge::convert::{
+    chunk_to_trajectory, image_to_chw, lowdim_from_joint_state, lowdim_from_multiarray,
+};
+use msg_bridge::msg::builtin_interfaces::Time;
+use msg_bridge::msg::diagnostic_msgs::{DiagnosticArray, DiagnosticStatus, KeyValue};
+use msg_bridge::msg::sensor_msgs::{Image, JointState};
+use msg_bridge::msg::std_msgs::{Float32MultiArray, Header};
+use msg_bridge::msg::std_srvs::{TriggerRequest, TriggerResponse};
+use msg_bridge::msg::trajectory_msgs::JointTrajectory;
+use msg_bridge::msg::RosType;
+
+use super::args::{resolve_name, RosArgs};
+use super::obs_buffer::{ObsBuffer, Sample};
+use super::params::{NodeParams, ProprioType, Reliability, TopicQos};
+use super::worker::{self, now_ns, quantile, ChunkPredictor, Schedule, Shared, WindowLayout};
+
+/// What the node needs to know about the checkpoint's observation and action.
+#[derive(Clone, Debug)]
+pub struct ObsLayout {
+    /// (name, height, width) per camera, in the checkpoint's order.
+    pub cameras: Vec<(String, usize, usize)>,
+    pub low_dim: usize,
+    pub n_obs_steps: usize,
+    pub action_dim: usize,
+}
+
+impl ObsLayout {
+    pub fn from_config(cfg: &crate::config::PolicyConfig) -> Self {
+        Self {
+            cameras: cfg
+                .obs
+                .cameras
+                .iter()
+                .map(|c| (c.name.clone(), c.height, c.width))
+                .collect(),
+            low_dim: cfg.obs.low_dim_total(),
+            n_obs_steps: cfg.n_obs_steps,
+            action_dim: cfg.action_dim,
+        }
+    }
+}
+
+/// The domain id from `ROS_DOMAIN_ID` (0 when unset).
+pub fn domain_id_from_env() -> anyhow::Result<u16> {
+    match std::env::var("ROS_DOMAIN_ID") {
+        Err(_) => Ok(0),
+        Ok(s) if s.trim().is_empty() => Ok(0),
+        Ok(s) => match s.trim().parse::<u16>() {
+            Ok(d) if d <= 232 => Ok(d),
+            _ => Err(anyhow!(
+                "ROS_DOMAIN_ID `{s}`: expected an integer in 0..=232"
+            )),
+        },
+    }
+}
+
+/// Whether discovery is restricted to this host (`ROS_LOCALHOST_ONLY=1` or
+/// `ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`).
+pub fn localhost_only_from_env() -> bool {
+    std::env::var("ROS_LOCALHOST_ONLY").is_ok_and(|v| v == "1")
+        || std::env::var("ROS_AUTOMATIC_DISCOVERY_RANGE")
+            .is_ok_and(|v| v.eq_ignore_ascii_case("localhost"))
+}
+
+/// A ROS context on `domain`, loopback only if asked.
+pub fn make_context(domain: u16, localhost_only: bool) -> anyhow::Result<Context> {
+    let mut b = DomainParticipantBuilder::new(domain);
+    if localhost_only {
+        b = b.with_only_networks([Ipv4Addr::LOCALHOST]);
+    }
+    let dp = b.build().context("cannot create the DDS participant")?;
+    Context::from_domain_participant(dp).context("cannot create the ROS context")
+}
+
+fn qos(q: TopicQos) -> QosProfile {
+    let p = QosProfile::subscription_default().history(History::KeepLast { depth: q.depth });
+    match q.reliability {
+        Reliability::BestEffort => p.reliability_best_effort(),
+        Reliability::Reliable => p.reliability_reliable(WhenFull::DEFAULT),
+    }
+}
+
+fn type_name<T: RosType>() -> MessageTypeName {
+    MessageTypeName::new(T::PACKAGE, T::NAME)
+}
+
+/// Logs to stderr (tracing) and `/rosout`, at most once per second per key (suppressed
+/// repeats are counted and reported with the next message).
+#[derive(Clone)]
+pub struct RateLimitedLog {
+    handle: Arc<NodeLoggingHandle>,
+    name: String,
+    last: Arc<Mutex<HashMap<String, (Instant, u64)>>>,
+}
+
+impl RateLimitedLog {
+    pub fn log(&self, level: LogLevel, key: &str, msg: &str) {
+        {
+            let mut last = self.last.lock();
+            let now = Instant::now();
+            match last.get_mut(key) {
+                Some((t, n)) if now.duration_since(*t) < Duration::from_secs(1) => {
+                    *n += 1;
+                    return;
+                }
+                Some((t, n)) => {
+                    let msg = if *n > 0 {
+                        format!("{msg} ({n} similar messages suppressed)")
+                    } else {
+                        msg.to_string()
+                    };
+                    *t = now;
+                    *n = 0;
+                    return self.emit(level, &msg);
+                }
+                None => {
+                    last.insert(key.to_string(), (now, 0));
+                }
+            }
+        }
+        self.emit(level, msg)
+    }
+
+    fn emit(&self, level: LogLevel, msg: &str) {
+        // rosout_raw publishes on /rosout and also logs through tracing (stderr)
+        let stamp = ros2_client::builtin_interfaces::Time::now();
+        self.handle
+            .rosout_raw(stamp, level, &self.name, msg, file!(), "mtdp_node", line!());
+    }
+}
+
+/// Per-source rejection counters and the last reason.
+#[derive(Default)]
+struct Rejects {
+    counts: Vec<AtomicU64>,
+    last: Mutex<Vec<Option<(i64, String)>>>,
+}
+
+impl Rejects {
+    fn new(n: usize) -> Self {
+        Self {
+            counts: (0..n).map(|_| AtomicU64::new(0)).collect(),
+            last: Mutex::new(vec![None; n]),
+        }
+    }
+    fn add(&self, i: usize, why: String) {
+        self.counts[i].fetch_add(1, Ordering::Relaxed);
+        self.last.lock()[i] = Some((now_ns(), why));
+    }
+}
+
+fn stamp_ns(h: &Header) -> i64 {
+    Time::as_nanos(&h.stamp)
+}
+
+/// A running node; dropping it does not stop it, call [`RunningNode::shutdown`].
+pub struct RunningNode {
+    pub shared: Arc<Shared>,
+    pub fqn: String,
+    node: Arc<Mutex<Node>>,
+}
+
+impl RunningNode {
+    pub fn shutdown(&self) {
+        self.shared.shutdown.store(true, Ordering::Relaxed);
+        self.node.lock().stop_spinner();
+    }
+}
+
+fn spawn_subscription<T, F>(
+    node: &mut Node,
+    topic: &str,
+    q: TopicQos,
+    mut on_msg: F,
+) -> anyhow::Result<()>
+where
+    T: RosType + DeserializeOwned + 'static + Send,
+    F: FnMut(T) + Send + 'static,
+{
+    let name = Name::parse(topic).map_err(|e| anyhow!("topic `{topic}`: {e:?}"))?;
+    let t = node
+        .create_topic(&name, type_name::<T>(), &qos(q))
+        .with_context(|| format!("topic `{topic}`"))?;
+    let sub = node
+        .create_subscription::<T>(&t, Some(qos(q)))
+        .with_context(|| format!("subscription `{topic}`"))?;
+    std::thread::Builder::new()
+        .name(format!("sub {topic}"))
+        .spawn(move || loop {
+            match block_on(sub.async_take()) {
+                Ok((m, _info)) => on_msg(m),
+                Err(e) => {
+                    tracing::warn!("{e:?}");
+                    std::thread::sleep(Duration::from_millis(10));
+                }
+            }
+        })?;
+    Ok(())
+}
+
+/// Starts the node: DDS entities, subscription threads, the worker, diagnostics and the reset
+/// service. Returns at once.
+pub fn start(
+    ctx: &Context,
+    ros: &RosArgs,
+    params: &NodeParams,
+    layout: &ObsLayout,
+    predictor: Box<dyn ChunkPredictor>,
+) -> anyhow::Result<RunningNode> {
+    let (name, ns) = ros.node_identity("mtdp_node");
+    let mut opts = NodeOptions::new()
+        .enable_rosout(true)
+        .start_parameter_services(true);
+    for (k, v) in params.declared() {
+        opts = opts.declare_parameter(k, v);
+    }
+    let node_name =
+        NodeName::new(&ns, &name).map_err(|e| anyhow!("node name `{ns}/{name}`: {e:?}"))?;
+    let mut node = ctx
+        .new_node(node_name, opts)
+        .context("cannot create the node")?;
+    let fqn = node.fully_qualified_name();
+    let topic = |t: &str| ros.remap(&resolve_name(t, &ns, &name), &ns, &name);
+    let log = RateLimitedLog {
+        handle: Arc::new(node.logging_handle()),
+        name: fqn.trim_start_matches('/').replace('/', "."),
+        last: Arc::default(),
+    };
+
+    let n_cams = layout.cameras.len();
+    let has_low = layout.low_dim > 0;
+    let n_sources = n_cams + usize::from(has_low);
+    let anchor = if has_low { n_cams } else { 0 };
+    let shared = Shared::new(ObsBuffer::new(
+        n_sources,
+        anchor,
+        layout.n_obs_steps,
+        params.stamp_tolerance_s,
+        params.obs_max_age_s,
+    ));
+    let rejects = Arc::new(Rejects::new(n_sources));
+    let mut source_names: Vec<String> = Vec::new();
+
+    // cameras
+    for (i, ((cam, h, w), t)) in layout.cameras.iter().zip(&params.image_topics).enumerate() {
+        let t = topic(t);
+        source_names.push(t.clone());
+        let (sh, rj, lg, (h, w), cam) = (
+            shared.clone(),
+            rejects.clone(),
+            log.clone(),
+            (*h, *w),
+            cam.clone(),
+        );
+        let tname = t.clone();
+        spawn_subscription::<Image, _>(&mut node, &t, params.image_qos, move |m| {
+            let recv = now_ns();
+            let res = image_to_chw(&m, h, w)
+                .map_err(|e| e.to_string())
+                .and_then(|img| {
+                    sh.buffer
+                        .lock()
+                        .push(
+                            i,
+                            Sample {
+                                stamp_ns: stamp_ns(&m.header),
+                                recv_ns: recv,
+                                data: Arc::new(img.data),
+                            },
+                        )
+                        .map_err(|e| e.to_string())
+                });
+            match res {
+                Ok(()) => {
+                    sh.wake.notify_all();
+                }
+                Err(e) => {
+                    lg.log(
+                        LogLevel::Error,
+                        &tname,
+                        &format!("rejected image on {tname} (camera `{cam}`): {e}"),
+                    );
+                    rj.add(i, e);
+                }
+            }
+        })?;
+    }
+    // proprio
+    if has_low {
+        let t = topic(&params.proprio_topic);
+        source_names.push(t.clone());
+        let (sh, rj, lg, dim, names) = (
+            shared.clone(),
+            rejects.clone(),
+            log.clone(),
+            layout.low_dim,
+            params.proprio_joint_names.clone(),
+        );
+        let tname = t.clone();
+        let push = move |res: Result<(i64, Vec<f32>), String>| {
+            let recv = now_ns();
+            let res = res.and_then(|(stamp, v)| {
+                sh.buffer
+                    .lock()
+                    .push(
+                        anchor,
+                        Sample {
+                            stamp_ns: stamp,
+                            recv_ns: recv,
+                            data: Arc::new(v),
+                        },
+                    )
+                    .map_err(|e| e.to_string())
+            });
+            match res {
+                Ok(()) => {
+                    sh.wake.notify_all();
+                }
+                Err(e) => {
+                    lg.log(
+                        LogLevel::Error,
+                        &tname,
+                        &format!("rejected proprio on {tname}: {e}"),
+                    );
+                    rj.add(anchor, e);
+                }
+            }
+        };
+        match params.proprio_type {
+            ProprioType::JointState => {
+                let push = push;
+                spawn_subscription::<JointState, _>(&mut node, &t, params.proprio_qos, move |m| {
+                    push(
+                        lowdim_from_joint_state(&m, &names, dim)
+                            .map(|v| (stamp_ns(&m.header), v))
+                            .map_err(|e| e.to_string()),
+                    )
+                })?
+            }
+            ProprioType::Float32MultiArray => {
+                let push = push;
+                // no header: the receive time is the stamp
+                spawn_subscription::<Float32MultiArray, _>(
+                    &mut node,
+                    &t,
+                    params.proprio_qos,
+                    move |m| {
+                        push(
+                            lowdim_from_multiarray(&m, dim)
+                                .map(|v| (now_ns(), v))
+                                .map_err(|e| e.to_string()),
+                        )
+                    },
+                )?
+            }
+        }
+    }
+
+    // chunk publisher
+    let action_topic = topic(&params.action_topic);
+    let an =
+        Name::parse(&action_topic).map_err(|e| anyhow!("action_topic `{action_topic}`: {e:?}"))?;
+    let at = node.create_topic(&an, type_name::<JointTrajectory>(), &qos(params.action_qos))?;
+    let action_pub = node.create_publisher::<JointTrajectory>(&at, Some(qos(params.action_qos)))?;
+
+    // diagnostics publisher
+    let diag_topic = topic("/diagnostics");
+    let dn = Name::parse(&diag_topic).map_err(|e| anyhow!("`{diag_topic}`: {e:?}"))?;
+    let dq = qos(TopicQos {
+        reliability: Reliability::Reliable,
+        depth: 10,
+    });
+    let dt = node.create_topic(&dn, type_name::<DiagnosticArray>(), &dq)?;
+    let diag_pub = node.create_publisher::<DiagnosticArray>(&dt, Some(dq))?;
+
+    // reset service
+    let reset_name = topic("~/reset");
+    let rn = Name::parse(&reset_name).map_err(|e| anyhow!("`{reset_name}`: {e:?}"))?;
+    let sq = QosProfile::publisher_default().history(History::KeepLast { depth: 10 });
+    let server = node.create_server::<TriggerRequest, TriggerResponse>(
+        ServiceMapping::Enhanced,
+        &rn,
+        &ServiceTypeName::new("std_srvs", "Trigger"),
+        sq.clone(),
+        sq,
+    )?;
+    {
+        let (sh, lg) = (shared.clone(), log.clone());
+        std::thread::Builder::new()
+            .name("reset".into())
+            .spawn(move || loop {
+                match block_on(server.async_receive_request()) {
+                    Ok((id, _req)) => {
+                        sh.buffer.lock().reset();
+                        sh.wake.notify_all();
+                        lg.log(
+                            LogLevel::Info,
+                            "reset",
+                            "reset: observation history cleared",
+                        );
+                        let resp = TriggerResponse {
+                            success: true,
+                            message: "observation history cleared".into(),
+                        };
+                        if let Err(e) = server.send_response(id, resp) {
+                            tracing::warn!("reset response: {e:?}");
+                        }
+                    }
+                    Err(e) => {
+                        tracing::warn!("reset request: {e:?}");
+                        std::thread::sleep(Duration::from_millis(10));
+                    }
+                }
+            })?;
+    }
+
+    // worker
+    {
+        let ta = params.n_action_steps.unwrap_or(1);
+        let sched = Schedule {
+            ta,
+            period_ns: (1e9 / params.control_rate_hz) as i64,
+            seed: params.seed,
+        };
+        let wl = WindowLayout {
+            n_cameras: n_cams,
+            has_low_dim: has_low,
+        };
+        let names = params.action_joint_names.clone();
+        let (rate, frame) = (params.control_rate_hz, params.action_frame_id.clone());
+        let lg = log.clone();
+        let sh = shared.clone();
+        let publish = Box::new(move |c: &worker::Chunk| -> anyhow::Result<()> {
+            let traj = chunk_to_trajectory(
+                &c.actions,
+                ta,
+                &names,
+                rate,
+                Time::from_nanos(c.stamp_ns),
+                &frame,
+            )?;
+            action_pub.publish(traj).map_err(|e| anyhow!("{e:?}"))
+        });
+        let on_error = Box::new(move |m: &str| lg.log(LogLevel::Error, "worker", m));
+        std::thread::Builder::new()
+            .name("inference".into())
+            .spawn(move || worker::run(sh, wl, sched, predictor, publish, on_error))?;
+    }
+
+    // diagnostics
+    {
+        let (sh, rj, fqn2) = (shared.clone(), rejects.clone(), fqn.clone());
+        let period = Duration::from_secs_f64(params.diagnostics_period_s);
+        let max_age = params.obs_max_age_s;
+        std::thread::Builder::new()
+            .name("diagnostics".into())
+            .spawn(move || {
+                let mut prev_overruns = 0;
+                while !sh.shutdown.load(Ordering::Relaxed) {
+                    std::thread::sleep(period);
+                    let msg = diagnostics(
+                        &sh,
+                        &rj,
+                        &source_names,
+                        &fqn2,
+                        max_age,
+                        &mut prev_overruns,
+                        period,
+                    );
+                    if let Err(e) = diag_pub.publish(msg) {
+                        tracing::warn!("diagnostics: {e:?}");
+                    }
+                }
+            })?;
+    }
+
+    // spinner (parameter services, discovery)
+    let spinner = node.spinner().context("cannot start the spinner")?;
+    std::thread::Builder::new()
+        .name("spinner".into())
+        .spawn(move || {
+            if let Err(e) = block_on(spinner.spin()) {
+                tracing::error!("spinner stopped: {e:?}");
+            }
+        })?;
+    log.log(
+        LogLevel::Info,
+        "start",
+        &format!("{fqn} started: chunks on {action_topic}"),
+    );
+    Ok(RunningNode {
+        shared,
+        fqn,
+        node: Arc::new(Mutex::new(node)),
+    })
+}
+
+fn diagnostics(
+    sh: &Shared,
+    rj: &Rejects,
+    sources: &[String],
+    fqn: &str,
+    max_age: f64,
+    prev_overruns: &mut u64,
+    period: Duration,
+) -> DiagnosticArray {
+    let now = now_ns();
+    let st = sh.stats.lock().clone();
+    let recv = sh.buffer.lock().last_receive_ns();
+    let mut values = Vec::new();
+    let mut kv = |k: &str, v: String| {
+        values.push(KeyValue {
+            key: k.into(),
+            value: v,
+        })
+    };
+    let ms = |v: Option<f64>| {
+        v.map(|x| format!("{:.2}", x * 1e3))
+            .unwrap_or_else(|| "nan".into())
+    };
+    kv(
+        "inference_latency_p50_ms",
+        ms(quantile(&st.inference_s, 0.5)),
+    );
+    kv(
+        "inference_latency_p99_ms",
+        ms(quantile(&st.inference_s, 0.99)),
+    );
+    kv(
+        "obs_to_chunk_latency_p50_ms",
+        ms(quantile(&st.obs_to_chunk_s, 0.5)),
+    );
+    kv(
+        "obs_to_chunk_latency_p99_ms",
+        ms(quantile(&st.obs_to_chunk_s, 0.99)),
+    );
+    kv("chunks_published", st.chunks.to_string());
+    kv("overruns", st.overruns.to_string());
+    kv("starved", st.starved.to_string());
+    kv(
+        "predict_errors",
+        (st.predict_errors + st.bad_outputs).to_string(),
+    );
+    let mut level = DiagnosticStatus::OK;
+    let mut message = "running".to_string();
+    let mut rejected_total = 0;
+    let mut recent_errors = Vec::new();
+    let last = rj.last.lock().clone();
+    for (i, s) in sources.iter().enumerate() {
+        let n = rj.counts[i].load(Ordering::Relaxed);
+        rejected_total += n;
+        kv(&format!("rejected[{s}]"), n.to_string());
+        let age = recv[i].map(|r| (now - r) as f64 * 1e-9);
+        kv(
+            &format!("obs_age_s[{s}]"),
+            age.map(|a| format!("{a:.3}"))
+                .unwrap_or_else(|| "never".into()),
+        );
+        if let Some((t, why)) = &last[i] {
+            kv(&format!("last_rejection[{s}]"), why.clone());
+            if (now - t) as f64 * 1e-9 <= period.as_secs_f64() * 1.5 {
+                recent_errors.push(format!("{s}: {why}"));
+            }
+        }
+        if age.is_some_and(|a| a > max_age) {
+            level = level.max(DiagnosticStatus::WARN);
+            recent_errors.push(format!("{s}: no message for {:.2} s", age.unwrap_or(0.0)));
+        }
+    }
+    kv("rejected_total", rejected_total.to_string());
+    if let Some(nr) = &st.not_ready {
+        kv("waiting", nr.to_string());
+        level = level.max(DiagnosticStatus::WARN);
+        message = nr.to_string();
+    }
+    if st.overruns > *prev_overruns {
+        level = level.max(DiagnosticStatus::WARN);
+        message = format!(
+            "{} overrun(s) in the last period",
+            st.overruns - *prev_overruns
+        );
+    }
+    *prev_overruns = st.overruns;
+    if !recent_errors.is_empty() {
+        level = DiagnosticStatus::ERROR;
+        message = recent_errors.join("; ");
+    }
+    if let Some(e) = &st.last_error {
+        kv("last_error", e.clone());
+    }
+    DiagnosticArray {
+        header: Header {
+            stamp: Time::from_nanos(now),
+            frame_id: String::new(),
+        },
+        status: vec![DiagnosticStatus {
+            level,
+            name: format!("{}: policy", fqn.trim_start_matches('/')),
+            message,
+            hardware_id: String::new(),
+            values,
+        }],
+    }
+}

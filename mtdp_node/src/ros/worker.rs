@@ -1,0 +1,350 @@
+//! The inference thread and its receding-horizon schedule.
+//!
+//! Subscriptions only push converted samples into the shared [`ObsBuffer`]; this thread takes
+//! the latest window, runs the [`ChunkPredictor`] and hands the chunk to a publish callback.
+//! Schedule: the first chunk of an episode starts as soon as `To` observation steps are there
+//! and its first action is due when it is published. Each later chunk is started so that it
+//! is ready when the current one runs out (`Ta / control_rate_hz` after its first action),
+//! using an estimate of the inference time (the p90 of recent ones plus a margin), and its
+//! first action is due exactly then. A chunk finishing after that is an *overrun* (counted,
+//! its stamp is its publish time). When observations are missing or stale the chain breaks
+//! and restarts from the next valid window.
+
+use std::collections::VecDeque;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use parking_lot::{Condvar, Mutex};
+
+use super::obs_buffer::{NotReady, ObsBuffer, Window};
+
+/// The observation window in the policy's layout (flat `f32`, batch 1).
+#[derive(Clone, Debug, Default)]
+pub struct ObsWindow {
+    /// Per camera, (To, 3, H, W).
+    pub images: Vec<Vec<f32>>,
+    /// (To, low-dim total).
+    pub low_dim: Vec<f32>,
+}
+
+/// Computes one action chunk: `ta x action_dim` values, row-major.
+pub trait ChunkPredictor: Send {
+    fn predict(&mut self, obs: &ObsWindow, seed: u64) -> anyhow::Result<Vec<f32>>;
+}
+
+/// How the sources of an observation step map to the window (sources: cameras in order, then
+/// the proprio source when there is one).
+#[derive(Clone, Debug)]
+pub struct WindowLayout {
+    pub n_cameras: usize,
+    pub has_low_dim: bool,
+}
+
+impl WindowLayout {
+    pub fn assemble(&self, w: &Window) -> ObsWindow {
+        let mut out = ObsWindow {
+            images: vec![Vec::new(); self.n_cameras],
+            low_dim: Vec::new(),
+        };
+        for step in &w.steps {
+            for c in 0..self.n_cameras {
+                out.images[c].extend_from_slice(&step[c]);
+            }
+            if self.has_low_dim {
+                out.low_dim.extend_from_slice(&step[self.n_cameras]);
+            }
+        }
+        out
+    }
+}
+
+/// A chunk ready to publish.
+#[derive(Clone, Debug)]
+pub struct Chunk {
+    /// ta x dim, row-major.
+    pub actions: Vec<f32>,
+    /// Time of the first action (ns).
+    pub stamp_ns: i64,
+    pub seq: u64,
+}
+
+/// Counters and latencies, read by the diagnostics.
+#[derive(Clone, Debug, Default)]
+pub struct Stats {
+    pub chunks: u64,
+    pub overruns: u64,
+    pub starved: u64,
+    pub predict_errors: u64,
+    pub bad_outputs: u64,
+    /// Inference latencies (s), last 256.
+    pub inference_s: VecDeque<f64>,
+    /// Newest observation received -> chunk published (s), last 256.
+    pub obs_to_chunk_s: VecDeque<f64>,
+    pub not_ready: Option<NotReady>,
+    pub last_error: Option<String>,
+}
+
+fn push_bounded(q: &mut VecDeque<f64>, v: f64) {
+    q.push_back(v);
+    if q.len() > 256 {
+        q.pop_front();
+    }
+}
+
+/// The `p` quantile (0..=1) of `v` by nearest rank; `None` when empty.
+pub fn quantile(v: &VecDeque<f64>, p: f64) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    let mut s: Vec<f64> = v.iter().copied().collect();
+    s.sort_by(f64::total_cmp);
+    let idx = ((p * s.len() as f64).ceil() as usize).clamp(1, s.len()) - 1;
+    Some(s[idx])
+}
+
+/// State shared by the subscriptions, the worker and the diagnostics.
+pub struct Shared {
+    pub buffer: Mutex<ObsBuffer>,
+    pub wake: Condvar,
+    pub stats: Mutex<Stats>,
+    pub shutdown: AtomicBool,
+}
+
+impl Shared {
+    pub fn new(buffer: ObsBuffer) -> Arc<Self> {
+        Arc::new(Self {
+            buffer: Mutex::new(buffer),
+            wake: Condvar::new(),
+            stats: Mutex::new(Stats::default()),
+            shutdown: AtomicBool::new(false),
+        })
+    }
+}
+
+/// Nanoseconds since the Unix epoch (the clock of the header stamps).
+pub fn now_ns() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as i64)
+        .unwrap_or(0)
+}
+
+/// The schedule parameters.
+#[derive(Clone, Debug)]
+pub struct Schedule {
+    pub ta: usize,
+    pub period_ns: i64,
+    pub seed: u64,
+}
+
+/// Runs the worker loop until `shared.shutdown` is set.
+pub fn run(
+    shared: Arc<Shared>,
+    layout: WindowLayout,
+    sched: Schedule,
+    mut predictor: Box<dyn ChunkPredictor>,
+    mut publish: Box<dyn FnMut(&Chunk) -> anyhow::Result<()> + Send>,
+    mut on_error: Box<dyn FnMut(&str) + Send>,
+) {
+    let chunk_ns = sched.ta as i64 * sched.period_ns;
+    let mut boundary: Option<i64> = None; // when the current chunk runs out
+    let mut generation = shared.buffer.lock().generation();
+    let mut seq = 0u64;
+    while !shared.shutdown.load(Ordering::Relaxed) {
+        let now = now_ns();
+        if let Some(b) = boundary {
+            let est = {
+                let st = shared.stats.lock();
+                quantile(&st.inference_s, 0.9).unwrap_or(0.0)
+            };
+            let lead = (est * 1.2 * 1e9) as i64 + 3_000_000;
+            let start_at = b - lead;
+            if now < start_at {
+                let wait = Duration::from_nanos((start_at - now).min(20_000_000) as u64);
+                std::thread::sleep(wait);
+                continue;
+            }
+        }
+        let window = {
+            let mut buf = shared.buffer.lock();
+            if buf.generation() != generation {
+                generation = buf.generation();
+                boundary = None;
+            }
+            match buf.window(now) {
+                Ok(w) => w,
+                Err(nr) => {
+                    if boundary.is_some_and(|b| now > b) {
+                        boundary = None;
+                        shared.stats.lock().starved += 1;
+                    }
+                    shared.stats.lock().not_ready = Some(nr);
+                    shared.wake.wait_for(&mut buf, Duration::from_millis(10));
+                    continue;
+                }
+            }
+        };
+        shared.stats.lock().not_ready = None;
+        let obs = layout.assemble(&window);
+        let t0 = now_ns();
+        let result = predictor.predict(&obs, sched.seed.wrapping_add(seq));
+        let t1 = now_ns();
+        {
+            let mut st = shared.stats.lock();
+            push_bounded(&mut st.inference_s, (t1 - t0) as f64 * 1e-9);
+        }
+        if shared.buffer.lock().generation() != window.generation {
+            continue; // reset while predicting: this chunk belongs to the previous episode
+        }
+        let actions = match result {
+            Ok(a) => a,
+            Err(e) => {
+                let msg = format!("inference failed: {e:#}");
+                {
+                    let mut st = shared.stats.lock();
+                    st.predict_errors += 1;
+                    st.last_error = Some(msg.clone());
+                }
+                on_error(&msg);
+                boundary = None;
+                std::thread::sleep(Duration::from_millis(50));
+                continue;
+            }
+        };
+        if actions.iter().any(|v| !v.is_finite()) {
+            let msg = "the policy produced non-finite actions; chunk dropped".to_string();
+            {
+                let mut st = shared.stats.lock();
+                st.bad_outputs += 1;
+                st.last_error = Some(msg.clone());
+            }
+            on_error(&msg);
+            boundary = None;
+            continue;
+        }
+        let stamp_ns = match boundary {
+            Some(b) if t1 <= b => b,
+            Some(_) => {
+                shared.stats.lock().overruns += 1;
+                t1
+            }
+            None => t1,
+        };
+        let chunk = Chunk {
+            actions,
+            stamp_ns,
+            seq,
+        };
+        seq += 1;
+        if let Err(e) = publish(&chunk) {
+            on_error(&format!("cannot publish the chunk: {e:#}"));
+        }
+        let done = now_ns();
+        let mut st = shared.stats.lock();
+        st.chunks += 1;
+        push_bounded(
+            &mut st.obs_to_chunk_s,
+            (done - window.newest_recv_ns) as f64 * 1e-9,
+        );
+        boundary = Some(stamp_ns + chunk_ns);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::obs_buffer::Sample;
+    use super::*;
+
+    /// Sums the window and sleeps a fixed time: a stand-in for the network to test the schedule.
+    struct Summer {
+        sleep: Duration,
+        ta: usize,
+    }
+    impl ChunkPredictor for Summer {
+        fn predict(&mut self, obs: &ObsWindow, _seed: u64) -> anyhow::Result<Vec<f32>> {
+            std::thread::sleep(self.sleep);
+            let s: f32 = obs.low_dim.iter().sum();
+            Ok(vec![s; self.ta])
+        }
+    }
+
+    fn feed(shared: &Shared, stop: &AtomicBool, period: Duration) {
+        let mut v = 0.0f32;
+        while !stop.load(Ordering::Relaxed) {
+            let t = now_ns();
+            let _ = shared.buffer.lock().push(
+                0,
+                Sample {
+                    stamp_ns: t,
+                    recv_ns: t,
+                    data: Arc::new(vec![v]),
+                },
+            );
+            shared.wake.notify_all();
+            v += 1.0;
+            std::thread::sleep(period);
+        }
+    }
+
+    fn run_for(infer_ms: u64, ta: usize) -> (Vec<Chunk>, Stats) {
+        let shared = Shared::new(ObsBuffer::new(1, 0, 2, 0.005, 0.5));
+        let out = Arc::new(Mutex::new(Vec::new()));
+        let stop = Arc::new(AtomicBool::new(false));
+        let (s2, o2) = (shared.clone(), out.clone());
+        let worker = std::thread::spawn(move || {
+            run(
+                s2,
+                WindowLayout {
+                    n_cameras: 0,
+                    has_low_dim: true,
+                },
+                Schedule {
+                    ta,
+                    period_ns: 20_000_000,
+                    seed: 0,
+                },
+                Box::new(Summer {
+                    sleep: Duration::from_millis(infer_ms),
+                    ta,
+                }),
+                Box::new(move |c| {
+                    o2.lock().push(c.clone());
+                    Ok(())
+                }),
+                Box::new(|_| {}),
+            )
+        });
+        let (s3, st3) = (shared.clone(), stop.clone());
+        let feeder = std::thread::spawn(move || feed(&s3, &st3, Duration::from_millis(20)));
+        std::thread::sleep(Duration::from_millis(700));
+        stop.store(true, Ordering::Relaxed);
+        shared.shutdown.store(true, Ordering::Relaxed);
+        feeder.join().unwrap();
+        worker.join().unwrap();
+        let chunks = out.lock().clone();
+        let stats = shared.stats.lock().clone();
+        (chunks, stats)
+    }
+
+    #[test]
+    fn receding_horizon_is_contiguous() {
+        // Ta 5 x 20 ms = 100 ms per chunk, inference 15 ms: chunks back to back, no overrun
+        let (chunks, stats) = run_for(15, 5);
+        assert!(chunks.len() >= 5, "{} chunks", chunks.len());
+        assert_eq!(stats.overruns, 0);
+        for w in chunks.windows(2) {
+            assert_eq!(w[1].stamp_ns - w[0].stamp_ns, 100_000_000);
+        }
+        // each chunk is computed from observations newer than the previous chunk's
+        assert!(chunks.windows(2).all(|w| w[1].actions[0] > w[0].actions[0]));
+    }
+
+    #[test]
+    fn slow_inference_counts_overruns() {
+        // Ta 2 x 20 ms = 40 ms per chunk, inference 60 ms: every chained chunk is late
+        let (chunks, stats) = run_for(60, 2);
+        assert!(chunks.len() >= 4);
+        assert!(stats.overruns as usize >= chunks.len() - 2, "{stats:?}");
+    }
+}
