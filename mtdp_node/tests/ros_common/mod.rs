@@ -1,0 +1,187 @@
+//! Shared helpers of the `ros_*` integration tests: a loopback DDS peer that publishes
+//! observations, collects chunks and diagnostics, and calls services.
+
+#![allow(dead_code)]
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use parking_lot::Mutex;
+use ros2_client::qos::{History, WhenFull};
+use ros2_client::{
+    Context, Message, MessageTypeName, Name, Node, NodeName, NodeOptions, Publisher, QosProfile,
+    ServiceMapping, ServiceTypeName,
+};
+use serde::{de::DeserializeOwned, Serialize};
+
+use msg_bridge::msg::builtin_interfaces::Time;
+use msg_bridge::msg::diagnostic_msgs::DiagnosticArray;
+use msg_bridge::msg::sensor_msgs::{Image, JointState};
+use msg_bridge::msg::std_msgs::Header;
+use msg_bridge::msg::trajectory_msgs::JointTrajectory;
+use msg_bridge::msg::RosType;
+
+/// A domain id for test number `idx` of this process (0..=232, away from 0).
+pub fn domain_for(idx: u32) -> u16 {
+    (1 + (std::process::id().wrapping_mul(7).wrapping_add(idx * 37)) % 230) as u16
+}
+
+pub fn now_ns() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_nanos() as i64
+}
+
+pub fn best_effort(depth: usize) -> QosProfile {
+    QosProfile::subscription_default().history(History::KeepLast { depth })
+}
+
+pub fn reliable(depth: usize) -> QosProfile {
+    QosProfile::subscription_default()
+        .reliability_reliable(WhenFull::DEFAULT)
+        .history(History::KeepLast { depth })
+}
+
+/// The test's own ROS node on the loopback domain.
+pub struct Peer {
+    pub node: Node,
+    pub ctx: Context,
+}
+
+/// A received message with its arrival time.
+pub type Log<T> = Arc<Mutex<Vec<(Instant, T)>>>;
+
+impl Peer {
+    pub fn new(domain: u16) -> Self {
+        let ctx = mtdp::ros::node::make_context(domain, true).expect("peer context");
+        let node = ctx
+            .new_node(NodeName::new("/", "test_peer").unwrap(), NodeOptions::new())
+            .expect("peer node");
+        Self { node, ctx }
+    }
+
+    pub fn publisher<T: RosType + Serialize>(
+        &mut self,
+        topic: &str,
+        q: QosProfile,
+    ) -> Publisher<T> {
+        let t = self
+            .node
+            .create_topic(
+                &Name::parse(topic).unwrap(),
+                MessageTypeName::new(T::PACKAGE, T::NAME),
+                &q,
+            )
+            .unwrap();
+        self.node.create_publisher::<T>(&t, Some(q)).unwrap()
+    }
+
+    /// Collects every message of `topic` in the background.
+    pub fn collect<T: RosType + DeserializeOwned + Send + 'static>(
+        &mut self,
+        topic: &str,
+        q: QosProfile,
+    ) -> Log<T> {
+        let t = self
+            .node
+            .create_topic(
+                &Name::parse(topic).unwrap(),
+                MessageTypeName::new(T::PACKAGE, T::NAME),
+                &q,
+            )
+            .unwrap();
+        let sub = self.node.create_subscription::<T>(&t, Some(q)).unwrap();
+        let log: Log<T> = Arc::default();
+        let l2 = log.clone();
+        std::thread::spawn(move || loop {
+            if let Ok((m, _)) = futures::executor::block_on(sub.async_take()) {
+                l2.lock().push((Instant::now(), m));
+            }
+        });
+        log
+    }
+
+    /// Calls a service, resending until a response arrives (requests sent before discovery
+    /// completes are lost).
+    pub fn call<Req, Resp>(
+        &mut self,
+        service: &str,
+        pkg: &str,
+        ty: &str,
+        req: Req,
+        timeout: Duration,
+    ) -> Option<Resp>
+    where
+        Req: Message + Clone + 'static,
+        Resp: Message + 'static,
+    {
+        let q = QosProfile::publisher_default().history(History::KeepLast { depth: 10 });
+        let client = self
+            .node
+            .create_client::<Req, Resp>(
+                ServiceMapping::Enhanced,
+                &Name::parse(service).unwrap(),
+                &ServiceTypeName::new(pkg, ty),
+                q.clone(),
+                q,
+            )
+            .unwrap();
+        let end = Instant::now() + timeout;
+        while Instant::now() < end {
+            let id = client.send_request(req.clone()).ok()?;
+            let resend = Instant::now() + Duration::from_millis(500);
+            while Instant::now() < resend {
+                if let Ok(Some((rid, resp))) = client.receive_response() {
+                    if rid == id {
+                        return Some(resp);
+                    }
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            }
+        }
+        None
+    }
+}
+
+pub fn header(stamp_ns: i64) -> Header {
+    Header {
+        stamp: Time::from_nanos(stamp_ns),
+        frame_id: String::new(),
+    }
+}
+
+/// An rgb8 image of a uniform gray `v`.
+pub fn image(stamp_ns: i64, w: u32, h: u32, v: u8) -> Image {
+    Image {
+        header: header(stamp_ns),
+        height: h,
+        width: w,
+        encoding: "rgb8".into(),
+        is_bigendian: 0,
+        step: w * 3,
+        data: vec![v; (w * h * 3) as usize],
+    }
+}
+
+pub fn joints(stamp_ns: i64, names: &[&str], pos: &[f64]) -> JointState {
+    JointState {
+        header: header(stamp_ns),
+        name: names.iter().map(|s| s.to_string()).collect(),
+        position: pos.to_vec(),
+        ..Default::default()
+    }
+}
+
+/// Chunks received after `t`.
+pub fn chunks_after(log: &Log<JointTrajectory>, t: Instant) -> Vec<JointTrajectory> {
+    log.lock()
+        .iter()
+        .filter(|(at, _)| *at >= t)
+        .map(|(_, m)| m.clone())
+        .collect()
+}
+
+pub fn last_diag(log: &Log<DiagnosticArray>) -> Option<DiagnosticArray> {
+    log.lock().last().map(|(_, d)| d.clone())
+}

@@ -1,0 +1,311 @@
+//! The node's DDS loop over real loopback DDS, in-process, with a stand-in predictor (the
+//! chunk repeats the newest proprio vector and the image mean, so the test can tell which
+//! observations a chunk came from). The real policy runs in `ros_node.rs`.
+//!
+//! Covers: chunk shape / finiteness / timing / continuity, parameters read back through the
+//! rcl_interfaces services, `~/reset`, and bad input (wrong encoding, wrong size, NaN,
+//! out-of-order stamps, a topic that stops) with diagnostics and recovery.
+
+mod ros_common;
+
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use ros2_client::rcl_interfaces::{GetParametersRequest, GetParametersResponse};
+use ros2_client::ParameterValue;
+
+use msg_bridge::msg::diagnostic_msgs::{DiagnosticArray, DiagnosticStatus};
+use msg_bridge::msg::sensor_msgs::{Image, JointState};
+use msg_bridge::msg::std_srvs::{TriggerRequest, TriggerResponse};
+use msg_bridge::msg::trajectory_msgs::JointTrajectory;
+use mtdp::ros::args::{parse_args, RawValue};
+use mtdp::ros::node::{make_context, start, ObsLayout, RunningNode};
+use mtdp::ros::params::NodeParams;
+use mtdp::ros::worker::{ChunkPredictor, ObsWindow};
+use ros_common::*;
+
+const TA: usize = 4;
+
+/// Each action row = [newest proprio x, newest image mean]: traceable to its observations.
+struct Echo;
+impl ChunkPredictor for Echo {
+    fn predict(&mut self, obs: &ObsWindow, _seed: u64) -> anyhow::Result<Vec<f32>> {
+        let x = obs.low_dim[obs.low_dim.len() - 2];
+        let img = &obs.images[0];
+        let plane = img.len() / 2; // To = 2
+        let mean = img[plane..].iter().sum::<f32>() / plane as f32;
+        std::thread::sleep(Duration::from_millis(5));
+        Ok([x, mean].repeat(TA))
+    }
+}
+
+fn start_node(domain: u16) -> RunningNode {
+    let ros = parse_args(
+        ["--ros-args", "-r", "__node:=mtdp_node"]
+            .iter()
+            .map(|s| s.to_string()),
+    )
+    .unwrap();
+    let s = |v: &str| RawValue::String(v.into());
+    let arr = |v: &[&str]| RawValue::Array(v.iter().map(|x| s(x)).collect());
+    let raw: BTreeMap<String, RawValue> = [
+        ("checkpoint", s("unused.safetensors")),
+        ("image_topics", arr(&["/top/image_raw"])),
+        ("proprio_joint_names", arr(&["agent_x", "agent_y"])),
+        ("action_joint_names", arr(&["action_x", "action_y"])),
+        ("n_action_steps", RawValue::Int(TA as i64)),
+        ("sampler", s("ddim")),
+        ("num_inference_steps", RawValue::Int(10)),
+        ("timestep_spacing", s("trailing")),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect();
+    let params = NodeParams::from_raw(&raw).unwrap();
+    let ctx = make_context(domain, true).unwrap();
+    let layout = ObsLayout {
+        cameras: vec![("top".into(), 8, 8)],
+        low_dim: 2,
+        n_obs_steps: 2,
+        action_dim: 2,
+    };
+    let node = start(&ctx, &ros, &params, &layout, Box::new(Echo)).unwrap();
+    std::mem::forget(ctx); // keep the participant for the whole test process
+    node
+}
+
+/// Publishes one observation step (image + joint state, same stamp).
+struct Feeder {
+    img: ros2_client::Publisher<Image>,
+    js: ros2_client::Publisher<JointState>,
+}
+
+impl Feeder {
+    fn new(peer: &mut Peer) -> Self {
+        Self {
+            img: peer.publisher("/top/image_raw", best_effort(2)),
+            js: peer.publisher("/joint_states", best_effort(10)),
+        }
+    }
+    fn step(&self, x: f64, gray: u8) {
+        let t = now_ns();
+        self.img.publish(image(t, 8, 8, gray)).unwrap();
+        self.js
+            .publish(joints(t, &["other", "agent_y", "agent_x"], &[9.0, 0.5, x]))
+            .unwrap();
+    }
+    /// `n` steps at 10 Hz, x counting from `x0`.
+    fn run(&self, x0: f64, n: usize, gray: u8) {
+        for i in 0..n {
+            self.step(x0 + i as f64, gray);
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+}
+
+fn assert_chunk_shape(c: &JointTrajectory) {
+    assert_eq!(c.joint_names, vec!["action_x", "action_y"]);
+    assert_eq!(c.points.len(), TA);
+    for (i, p) in c.points.iter().enumerate() {
+        assert_eq!(p.positions.len(), 2);
+        assert!(p.positions.iter().all(|v| v.is_finite()));
+        assert!((p.time_from_start.as_secs_f64() - i as f64 * 0.1).abs() < 1e-9);
+    }
+}
+
+#[test]
+fn ros_loop_chunks_and_parameters() {
+    let domain = domain_for(0);
+    let _node = start_node(domain);
+    let mut peer = Peer::new(domain);
+    let chunks = peer.collect::<JointTrajectory>("/mtdp_node/action_chunk", reliable(10));
+    let feeder = Feeder::new(&mut peer);
+    let t0 = Instant::now();
+    feeder.run(0.0, 30, 128);
+    let got = chunks_after(&chunks, t0);
+    // 3 s of observations, chunks of 0.4 s: at least 5 once discovery settled
+    assert!(got.len() >= 5, "{} chunks", got.len());
+    for c in &got {
+        assert_chunk_shape(c);
+        assert!((c.points[0].positions[1] - 128.0 / 255.0).abs() < 1e-6);
+    }
+    // receding horizon: each chunk starts where the previous one ends
+    for w in got.windows(2) {
+        let dt = w[1].header.stamp.as_secs_f64() - w[0].header.stamp.as_secs_f64();
+        assert!((dt - 0.4).abs() < 1e-6, "chunk stamps {dt} s apart");
+        assert!(w[1].points[0].positions[0] > w[0].points[0].positions[0]);
+    }
+    // the first action is due no earlier than the chunk is published (within clock noise)
+    // parameters through the rcl_interfaces services
+    let names = [
+        "control_rate_hz",
+        "n_action_steps",
+        "action_joint_names",
+        "sampler",
+        "obs_max_age_s",
+    ];
+    let resp: GetParametersResponse = peer
+        .call(
+            "/mtdp_node/get_parameters",
+            "rcl_interfaces",
+            "GetParameters",
+            GetParametersRequest {
+                names: names.iter().map(|s| s.to_string()).collect(),
+            },
+            Duration::from_secs(5),
+        )
+        .expect("get_parameters answered");
+    let vals: Vec<ParameterValue> = resp.values.into_iter().map(ParameterValue::from).collect();
+    assert_eq!(
+        vals,
+        vec![
+            ParameterValue::Double(10.0),
+            ParameterValue::Integer(TA as i64),
+            ParameterValue::StringArray(vec!["action_x".into(), "action_y".into()]),
+            ParameterValue::String("ddim".into()),
+            ParameterValue::Double(0.5),
+        ]
+    );
+}
+
+#[test]
+fn ros_loop_reset_clears_history() {
+    let domain = domain_for(1);
+    let _node = start_node(domain);
+    let mut peer = Peer::new(domain);
+    let chunks = peer.collect::<JointTrajectory>("/mtdp_node/action_chunk", reliable(10));
+    let feeder = Feeder::new(&mut peer);
+    feeder.run(0.0, 12, 100);
+    assert!(!chunks.lock().is_empty(), "no chunk before the reset");
+    // stop feeding, reset, then feed a new episode with x from 1000
+    let resp: TriggerResponse = peer
+        .call(
+            "/mtdp_node/reset",
+            "std_srvs",
+            "Trigger",
+            TriggerRequest::default(),
+            Duration::from_secs(5),
+        )
+        .expect("reset answered");
+    assert!(resp.success);
+    let t_reset = Instant::now();
+    feeder.run(1000.0, 15, 100);
+    let after = chunks_after(&chunks, t_reset);
+    assert!(!after.is_empty(), "no chunk after the reset");
+    // the first chunk after the reset comes from the second fresh observation or later
+    let x = after[0].points[0].positions[0];
+    assert!(x >= 1001.0, "first chunk after reset used x = {x}");
+}
+
+#[test]
+fn ros_loop_bad_input_is_rejected_and_reported() {
+    let domain = domain_for(2);
+    let _node = start_node(domain);
+    let mut peer = Peer::new(domain);
+    let chunks = peer.collect::<JointTrajectory>("/mtdp_node/action_chunk", reliable(10));
+    let diags = peer.collect::<DiagnosticArray>("/diagnostics", reliable(10));
+    let feeder = Feeder::new(&mut peer);
+    feeder.run(0.0, 10, 50);
+    assert!(!chunks.lock().is_empty(), "no chunk from good input");
+
+    // each kind of bad input for 1 s; proprio x = -1 marks the bad steps
+    let bad_steps: Vec<(&str, Box<dyn Fn(i64) + '_>)> = vec![
+        (
+            "wrong encoding",
+            Box::new(|t| {
+                let mut im = image(t, 8, 8, 50);
+                im.encoding = "yuv422".into();
+                feeder.img.publish(im).unwrap();
+                feeder
+                    .js
+                    .publish(joints(t, &["agent_x", "agent_y"], &[-1.0, 0.0]))
+                    .unwrap();
+            }),
+        ),
+        (
+            "wrong size",
+            Box::new(|t| {
+                let mut im = image(t, 8, 8, 50);
+                im.data.truncate(100);
+                feeder.img.publish(im).unwrap();
+                feeder
+                    .js
+                    .publish(joints(t, &["agent_x", "agent_y"], &[-1.0, 0.0]))
+                    .unwrap();
+            }),
+        ),
+        (
+            "NaN",
+            Box::new(|t| {
+                feeder.img.publish(image(t, 8, 8, 50)).unwrap();
+                feeder
+                    .js
+                    .publish(joints(t, &["agent_x", "agent_y"], &[-1.0, f64::NAN]))
+                    .unwrap();
+            }),
+        ),
+        (
+            "out-of-order stamps",
+            Box::new(|t| {
+                let old = t - 5_000_000_000;
+                feeder.img.publish(image(old, 8, 8, 50)).unwrap();
+                feeder
+                    .js
+                    .publish(joints(old, &["agent_x", "agent_y"], &[-1.0, 0.0]))
+                    .unwrap();
+            }),
+        ),
+        (
+            "topic stops",
+            Box::new(|t| {
+                feeder
+                    .js
+                    .publish(joints(t, &["agent_x", "agent_y"], &[-1.0, 0.0]))
+                    .unwrap();
+            }),
+        ),
+    ];
+    let mut x = 100.0;
+    for (what, bad) in &bad_steps {
+        let t_bad = Instant::now();
+        for _ in 0..12 {
+            bad(now_ns());
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        // no chunk from bad data; after obs_max_age_s (0.5 s) + one chunk, no chunk at all
+        let during = chunks_after(&chunks, t_bad);
+        assert!(
+            during
+                .iter()
+                .all(|c| c.points.iter().all(|p| p.positions[0] >= 0.0)),
+            "{what}: a chunk was computed from bad data"
+        );
+        let late: Vec<_> = chunks_after(&chunks, t_bad + Duration::from_millis(950));
+        assert!(
+            late.is_empty(),
+            "{what}: {} chunks while the input was bad",
+            late.len()
+        );
+        let d = last_diag(&diags).expect("diagnostics published");
+        let st = &d.status[0];
+        assert!(
+            st.level >= DiagnosticStatus::WARN,
+            "{what}: diagnostics level {} ({})",
+            st.level,
+            st.message
+        );
+        if *what != "topic stops" {
+            assert_eq!(st.level, DiagnosticStatus::ERROR, "{what}: {}", st.message);
+            let rejected: u64 = st.value("rejected_total").unwrap().parse().unwrap();
+            assert!(rejected > 0, "{what}: no rejection counted");
+        }
+        // good input again: chunks resume
+        let t_good = Instant::now();
+        feeder.run(x, 10, 50);
+        x += 10.0;
+        assert!(
+            !chunks_after(&chunks, t_good).is_empty(),
+            "{what}: no recovery"
+        );
+    }
+}
