@@ -1,0 +1,130 @@
+//! The `mtdp_node` binary's start-up errors: a bad parameter file, a missing or bad parameter
+//! and a bad checkpoint each exit with status 2 and one stderr line naming the file or key.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn tmpdir(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("mtdp_ros_cli_{}_{tag}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Runs the node with `args`; returns (exit code, stderr lines that are not log lines).
+fn run(args: &[&str]) -> (Option<i32>, Vec<String>) {
+    let out = Command::new(env!("CARGO_BIN_EXE_mtdp_node"))
+        .args(args)
+        .env("ROS_DOMAIN_ID", "231")
+        .env("ROS_LOCALHOST_ONLY", "1")
+        .output()
+        .expect("run mtdp_node");
+    let err = String::from_utf8_lossy(&out.stderr);
+    let lines = err
+        .lines()
+        .filter(|l| l.starts_with("mtdp_node:"))
+        .map(str::to_string)
+        .collect();
+    (out.status.code(), lines)
+}
+
+fn write(dir: &Path, name: &str, text: &str) -> String {
+    let p = dir.join(name);
+    std::fs::write(&p, text).unwrap();
+    p.display().to_string()
+}
+
+fn expect_exit2(args: &[&str], needle: &str) {
+    let (code, lines) = run(args);
+    assert_eq!(code, Some(2), "args {args:?}: {lines:?}");
+    assert_eq!(lines.len(), 1, "{lines:?}");
+    assert!(
+        lines[0].contains(needle),
+        "`{}` does not name `{needle}`",
+        lines[0]
+    );
+}
+
+#[test]
+fn ros_cli_bad_parameter_file() {
+    let d = tmpdir("file");
+    let bad = write(
+        &d,
+        "broken.yaml",
+        "/**:\n  ros__parameters:\n    checkpoint: [unclosed\n",
+    );
+    expect_exit2(&["--ros-args", "--params-file", &bad], "broken.yaml");
+    let missing = d.join("nope.yaml").display().to_string();
+    expect_exit2(&["--ros-args", "--params-file", &missing], "nope.yaml");
+    let layout = write(&d, "layout.yaml", "checkpoint: x\n");
+    expect_exit2(&["--ros-args", "--params-file", &layout], "layout.yaml");
+    expect_exit2(&["--ros-args", "--bogus-flag"], "--bogus-flag");
+}
+
+#[test]
+fn ros_cli_missing_or_bad_parameter() {
+    let d = tmpdir("param");
+    let f = write(
+        &d,
+        "p.yaml",
+        "/**:\n  ros__parameters:\n    action_joint_names: [action_x, action_y]\n",
+    );
+    expect_exit2(&["--ros-args", "--params-file", &f], "`checkpoint`");
+    expect_exit2(
+        &[
+            "--ros-args",
+            "--params-file",
+            &f,
+            "-p",
+            "checkpoint:=c.safetensors",
+            "-p",
+            "sampler:=euler",
+        ],
+        "`sampler`",
+    );
+    expect_exit2(
+        &[
+            "--ros-args",
+            "--params-file",
+            &f,
+            "-p",
+            "checkpoint:=c.safetensors",
+            "-p",
+            "control_rate_hz:=-5.0",
+        ],
+        "`control_rate_hz`",
+    );
+    let f2 = write(
+        &d,
+        "q.yaml",
+        "/**:\n  ros__parameters:\n    checkpoint: c.safetensors\n",
+    );
+    expect_exit2(
+        &["--ros-args", "--params-file", &f2],
+        "`action_joint_names`",
+    );
+}
+
+#[test]
+fn ros_cli_bad_checkpoint() {
+    let d = tmpdir("ckpt");
+    let junk = write(&d, "junk.safetensors", "this is not a checkpoint");
+    let f = write(
+        &d,
+        "p.yaml",
+        &format!(
+            "/**:\n  ros__parameters:\n    checkpoint: {junk}\n    action_joint_names: [a, b]\n"
+        ),
+    );
+    expect_exit2(&["--ros-args", "--params-file", &f], "junk.safetensors");
+    let absent = d.join("absent.safetensors").display().to_string();
+    expect_exit2(
+        &[
+            "--ros-args",
+            "--params-file",
+            &f,
+            "-p",
+            &format!("checkpoint:={absent}"),
+        ],
+        "absent.safetensors",
+    );
+}
