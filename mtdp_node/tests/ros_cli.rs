@@ -128,3 +128,20 @@ fn ros_cli_bad_checkpoint() {
         "absent.safetensors",
     );
 }
+
+#[test]
+fn ros_cli_shipped_parameter_files_parse() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config");
+    let mut n = 0;
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().is_some_and(|x| x == "yaml") {
+            let raw = mtdp::ros::args::read_params_file(&p, "/mtdp_node").unwrap();
+            let params = mtdp::ros::params::NodeParams::from_raw(&raw)
+                .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+            assert!(params.checkpoint.starts_with("checkpoints"));
+            n += 1;
+        }
+    }
+    assert!(n >= 12, "{n} parameter files");
+}
