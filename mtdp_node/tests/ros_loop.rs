@@ -209,7 +209,8 @@ fn ros_loop_bad_input_is_rejected_and_reported() {
     assert!(!chunks.lock().is_empty(), "no chunk from good input");
 
     // each kind of bad input for 1 s; proprio x = -1 marks the bad steps
-    let bad_steps: Vec<(&str, Box<dyn Fn(i64) + '_>)> = vec![
+    type BadStep<'a> = (&'a str, Box<dyn Fn(i64) + 'a>);
+    let bad_steps: Vec<BadStep> = vec![
         (
             "wrong encoding",
             Box::new(|t| {

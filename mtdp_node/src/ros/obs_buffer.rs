@@ -121,7 +121,9 @@ impl ObsBuffer {
 
     /// The `To` newest complete steps at time `now_ns`.
     pub fn window(&self, now_ns: i64) -> Result<Window, NotReady> {
-        let mut steps: Vec<(i64, i64, Vec<Arc<Vec<f32>>>)> = Vec::with_capacity(self.n_steps);
+        // (anchor stamp, newest receive time, one sample per source)
+        type Step = (i64, i64, Vec<Arc<Vec<f32>>>);
+        let mut steps: Vec<Step> = Vec::with_capacity(self.n_steps);
         for a in self.sources[self.anchor].iter().rev() {
             let mut step = Vec::with_capacity(self.sources.len());
             let mut recv = a.recv_ns;

@@ -48,8 +48,8 @@ impl WindowLayout {
             low_dim: Vec::new(),
         };
         for step in &w.steps {
-            for c in 0..self.n_cameras {
-                out.images[c].extend_from_slice(&step[c]);
+            for (img, data) in out.images.iter_mut().zip(step) {
+                img.extend_from_slice(data);
             }
             if self.has_low_dim {
                 out.low_dim.extend_from_slice(&step[self.n_cameras]);
@@ -138,13 +138,16 @@ pub struct Schedule {
     pub seed: u64,
 }
 
+/// Publishes a chunk (the DDS side).
+pub type PublishFn = Box<dyn FnMut(&Chunk) -> anyhow::Result<()> + Send>;
+
 /// Runs the worker loop until `shared.shutdown` is set.
 pub fn run(
     shared: Arc<Shared>,
     layout: WindowLayout,
     sched: Schedule,
     mut predictor: Box<dyn ChunkPredictor>,
-    mut publish: Box<dyn FnMut(&Chunk) -> anyhow::Result<()> + Send>,
+    mut publish: PublishFn,
     mut on_error: Box<dyn FnMut(&str) + Send>,
 ) {
     let chunk_ns = sched.ta as i64 * sched.period_ns;
