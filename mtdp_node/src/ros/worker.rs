@@ -5,7 +5,7 @@
 //! Schedule: the first chunk of an episode starts as soon as `To` observation steps are there
 //! and its first action is due when it is published. Each later chunk is started so that it
 //! is ready when the current one runs out (`Ta / control_rate_hz` after its first action),
-//! using an estimate of the inference time (the p90 of recent ones plus a margin), and its
+//! using an estimate of the inference time (1.5 x the p90 of recent ones + 10 ms), and its
 //! first action is due exactly then. A chunk finishing after that is an *overrun* (counted,
 //! its stamp is its publish time). When observations are missing or stale the chain breaks
 //! and restarts from the next valid window.
@@ -161,7 +161,7 @@ pub fn run(
                 let st = shared.stats.lock();
                 quantile(&st.inference_s, 0.9).unwrap_or(0.0)
             };
-            let lead = (est * 1.2 * 1e9) as i64 + 3_000_000;
+            let lead = (est * 1.5 * 1e9) as i64 + 10_000_000;
             let start_at = b - lead;
             if now < start_at {
                 let wait = Duration::from_nanos((start_at - now).min(20_000_000) as u64);
