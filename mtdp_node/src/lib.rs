@@ -26,3 +26,4 @@ pub mod policy;
 pub mod vision;
 
 pub use error::{Error, Result};
+pub mod ros;
