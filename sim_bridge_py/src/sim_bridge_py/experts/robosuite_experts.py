@@ -65,6 +65,7 @@ class _Arm:
         self.robot = robot
         arm = robot.arms[0]
         self.site_id = robot.eef_site_id[arm]
+        self.i_err = np.zeros(3)
         sim = env.env.sim
         try:
             root = robot.robot_model.root_body
@@ -78,9 +79,27 @@ class _Arm:
     def rot(self) -> np.ndarray:
         return np.array(self.env.env.sim.data.site_xmat[self.site_id]).reshape(3, 3)
 
+    def descend(self, target_pos: np.ndarray, target_rot: np.ndarray, gripper: float, hold_z: float,
+                xy_tol: float = 0.004, max_speed: float = 0.3) -> np.ndarray:
+        """Go down only while centred over the target: stay at min(current, hold_z) while off by > xy_tol."""
+        pos = self.pos()
+        tgt = np.array(target_pos, dtype=np.float64)
+        if np.linalg.norm(tgt[:2] - pos[:2]) > xy_tol:
+            tgt[2] = max(min(pos[2], hold_z), tgt[2])
+        return self.action(tgt, target_rot, gripper, max_speed=max_speed)
+
+    def rot_err(self, target_rot: np.ndarray) -> float:
+        return float(np.linalg.norm(_axis_angle(target_rot @ self.rot().T)))
+
     def action(self, target_pos: np.ndarray, target_rot: np.ndarray, gripper: float, max_speed: float = 0.6,
                max_rot: float = 0.6) -> np.ndarray:
-        dp = (target_pos - self.pos()) / POS_SCALE
+        err = target_pos - self.pos()
+        # small integral term: the OSC leaves a few mm of steady-state error (load, posture)
+        if np.linalg.norm(err) < 0.02:
+            self.i_err = np.clip(self.i_err + 0.3 * err, -0.01, 0.01)
+        else:
+            self.i_err[:] = 0.0
+        dp = (err + self.i_err) / POS_SCALE
         n = np.linalg.norm(dp)
         if n > max_speed:
             dp *= max_speed / n
@@ -109,14 +128,22 @@ class _StateMachineExpert:
         self.phase = 0
         self.t_phase = 0
         self.memo = {}
+        self.retries = 0
         self.down_rot = self.arms[0].rot()  # gripper pointing down at reset
         self.setup()
 
     def end_episode(self) -> dict[str, Any]:
-        return {"final_phase": self.phase}
+        return {"final_phase": self.phase, "retries": self.retries}
 
     def setup(self) -> None:
         pass
+
+    def retry(self) -> None:
+        """Grasp failed: open and start over from the approach."""
+        self.retries = getattr(self, "retries", 0) + 1
+        self.phase = 0
+        self.t_phase = -1
+        self.memo = {}
 
     def next_phase(self) -> None:
         self.phase += 1
@@ -159,7 +186,8 @@ class LiftExpert(_StateMachineExpert):
         rot = self.grasp_rot(_yaw_of(self.body_rot(self.cube_id)), math.pi / 2)
         if self.phase == 0:  # hover above the cube
             tgt = cube + np.array([0, 0, 0.08])
-            if (self.near(arm.pos(), tgt, 0.015) and self.t_phase > 5) or self.t_phase > 60:
+            ready = self.near(arm.pos(), tgt, 0.015) and arm.rot_err(rot) < 0.08
+            if (ready and self.t_phase > 5) or self.t_phase > 60:
                 self.next_phase()
             return arm.action(tgt, rot, -1.0)
         if self.phase == 1:  # descend
@@ -204,12 +232,15 @@ class CanExpert(_StateMachineExpert):
         if self.phase == 2:  # close
             if self.t_phase == 0:
                 self.memo["grasp"] = arm.pos()
+                self.memo["obj_z"] = can[2]
             if self.t_phase > 10:
                 self.next_phase()
             return arm.action(self.memo["grasp"], rot, 1.0)
         if self.phase == 3:  # lift
             tgt = np.array([*self.memo["grasp"][:2], safe_z])
-            if arm.pos()[2] > safe_z - 0.03 or self.t_phase > 60:
+            if arm.pos()[2] > self.memo["grasp"][2] + 0.06 and can[2] < self.memo["obj_z"] + 0.02:
+                self.retry()  # the can stayed on the table
+            elif arm.pos()[2] > safe_z - 0.03 or self.t_phase > 60:
                 self.next_phase()
             return arm.action(tgt, rot, 1.0)
         if self.phase == 4:  # carry over the bin (object xy onto target xy)
@@ -253,35 +284,61 @@ class SquareExpert(_StateMachineExpert):
         nut_rot = self.body_rot(self.nut_id)
         handle = self.handle()
         peg = self.body_pos(self.peg_id)
-        # handle axis = nut x axis; fingers should close across it
+        # handle axis = nut x axis; the fingers (closing along the gripper x axis) must close across it.
+        # Plan once: which of the two finger orientations to grasp with and which of the three allowed final
+        # handle directions (sideways or towards the robot: reachable) to turn the nut to, keeping the wrist
+        # rotation from its reset yaw small.
         handle_yaw = _yaw_of(nut_rot)
-        grip_rot = self.grasp_rot(handle_yaw + math.pi / 2, math.pi)
+        if "grasp_delta" not in self.memo:
+            base = _yaw_of(self.down_rot)
+            best = None
+            for g in (handle_yaw + math.pi / 2, handle_yaw - math.pi / 2):
+                dg = _wrap(g - base, 2 * math.pi)
+                for target in (math.pi / 2, math.pi, -math.pi / 2):
+                    df = dg + _wrap(target - handle_yaw, 2 * math.pi)
+                    cost = max(abs(dg), abs(df)) + 0.1 * abs(df - dg)
+                    if best is None or cost < best[0]:
+                        best = (cost, dg, target)
+            assert best is not None
+            self.memo["grasp_delta"], self.memo["handle_target"] = best[1], best[2]
+            self.memo["plan_yaw"] = handle_yaw
+        # follow the handle yaw while approaching (closed loop, in case the nut gets nudged)
+        yaw_drift = _wrap(handle_yaw - self.memo["plan_yaw"], 2 * math.pi)
+        grip_rot = _rot_z(self.memo["grasp_delta"] + yaw_drift) @ self.down_rot
         if self.phase == 0:  # hover above the handle
             tgt = handle + np.array([0, 0, 0.08])
-            if (self.near(arm.pos(), tgt, 0.012) and self.t_phase > 5) or self.t_phase > 80:
+            ready = self.near(arm.pos(), tgt, 0.006) and arm.rot_err(grip_rot) < 0.05
+            if (ready and self.t_phase > 5) or self.t_phase > 80:
                 self.next_phase()
+                self.memo["hover_z"] = tgt[2]
             return arm.action(tgt, grip_rot, -1.0, max_speed=1.0)
         if self.phase == 1:  # descend
-            tgt = handle + np.array([0, 0, -0.002])
-            if self.near(arm.pos(), tgt, 0.006) or self.t_phase > 50:
+            tgt = np.array([handle[0], handle[1], max(handle[2] + 0.004, self.table_z + 0.014)])
+            if self.near(arm.pos(), tgt, 0.005) or self.t_phase > 60:
                 self.next_phase()
-            return arm.action(tgt, grip_rot, -1.0, max_speed=0.3)
+            return arm.descend(tgt, grip_rot, -1.0, hold_z=self.memo["hover_z"], xy_tol=0.003, max_speed=0.25)
         if self.phase == 2:  # close
             if self.t_phase == 0:
                 self.memo["grasp"] = arm.pos()
                 self.memo["rot"] = arm.rot()
+                self.memo["obj_z"] = nut[2]
             if self.t_phase > 10:
                 self.next_phase()
             return arm.action(self.memo["grasp"], self.memo["rot"], 1.0)
-        # align the nut's yaw with the peg (square: 90 degree symmetry) by rotating about z
-        yaw_err = _wrap(0.0 - handle_yaw, math.pi / 2)
-        if "carry_rot" not in self.memo:
-            self.memo["carry_rot"] = _rot_z(yaw_err) @ self.memo["rot"]
-        carry_rot = self.memo["carry_rot"]
-        safe_z = self.table_z + 0.25
+        # Align the nut's yaw with the peg (square: 90 degree symmetry) by rotating about z.  Of the four
+        # equivalent yaws, keep the handle pointing sideways or towards the robot, never away from it: the
+        # gripper then stays within the arm's reach when the nut's centre is over the peg.
+        # closed loop on the nut's yaw (it can turn in the fingers): gripper yaw += nut yaw error
+        yaw_err = _wrap(self.memo["handle_target"] - handle_yaw, 2 * math.pi)
+        grip_yaw = _yaw_of(arm.rot()) + yaw_err
+        carry_rot = _rot_z(_wrap(grip_yaw - _yaw_of(self.down_rot), 2 * math.pi)) @ self.down_rot
+        safe_z = self.table_z + 0.2
         if self.phase == 3:  # lift and rotate
             tgt = np.array([*self.memo["grasp"][:2], safe_z])
-            if (arm.pos()[2] > safe_z - 0.03 and abs(_wrap(handle_yaw, math.pi / 2)) < 0.04) or self.t_phase > 80:
+            if arm.pos()[2] > self.memo["grasp"][2] + 0.06 and nut[2] < self.memo["obj_z"] + 0.02:
+                self.retry()  # the nut stayed on the table
+                return arm.action(arm.pos() + np.array([0, 0, 0.02]), arm.rot(), -1.0)
+            if (arm.pos()[2] > safe_z - 0.03 and abs(yaw_err) < 0.03) or self.t_phase > 80:
                 self.next_phase()
             return arm.action(tgt, carry_rot, 1.0)
         offset = nut[:2] - arm.pos()[:2]
