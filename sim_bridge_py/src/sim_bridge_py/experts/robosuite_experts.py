@@ -96,7 +96,7 @@ class _Arm:
         err = target_pos - self.pos()
         # small integral term: the OSC leaves a few mm of steady-state error (load, posture)
         if np.linalg.norm(err) < 0.02:
-            self.i_err = np.clip(self.i_err + 0.3 * err, -0.01, 0.01)
+            self.i_err = np.clip(self.i_err + 0.3 * err, -0.02, 0.02)
         else:
             self.i_err[:] = 0.0
         dp = (err + self.i_err) / POS_SCALE
@@ -296,7 +296,9 @@ class SquareExpert(_StateMachineExpert):
                 dg = _wrap(g - base, 2 * math.pi)
                 for target in (math.pi / 2, math.pi, -math.pi / 2):
                     df = dg + _wrap(target - handle_yaw, 2 * math.pi)
-                    cost = max(abs(dg), abs(df)) + 0.1 * abs(df - dg)
+                    # turning the gripper far clockwise (negative yaw) from its reset yaw stalls the arm
+                    # (wrist joint limit): penalise it
+                    cost = max(abs(dg), abs(df)) + 0.1 * abs(df - dg) + (1.0 if dg < -0.8 else 0.0)
                     if best is None or cost < best[0]:
                         best = (cost, dg, target)
             assert best is not None
@@ -307,16 +309,16 @@ class SquareExpert(_StateMachineExpert):
         grip_rot = _rot_z(self.memo["grasp_delta"] + yaw_drift) @ self.down_rot
         if self.phase == 0:  # hover above the handle
             tgt = handle + np.array([0, 0, 0.08])
-            ready = self.near(arm.pos(), tgt, 0.006) and arm.rot_err(grip_rot) < 0.05
+            ready = self.near(arm.pos(), tgt, 0.008) and arm.rot_err(grip_rot) < 0.05
             if (ready and self.t_phase > 5) or self.t_phase > 80:
                 self.next_phase()
                 self.memo["hover_z"] = tgt[2]
             return arm.action(tgt, grip_rot, -1.0, max_speed=1.0)
         if self.phase == 1:  # descend
             tgt = np.array([handle[0], handle[1], max(handle[2] + 0.004, self.table_z + 0.014)])
-            if self.near(arm.pos(), tgt, 0.005) or self.t_phase > 60:
+            if self.near(arm.pos(), tgt, 0.008) or self.t_phase > 60:
                 self.next_phase()
-            return arm.descend(tgt, grip_rot, -1.0, hold_z=self.memo["hover_z"], xy_tol=0.003, max_speed=0.25)
+            return arm.descend(tgt, grip_rot, -1.0, hold_z=self.memo["hover_z"], xy_tol=0.007, max_speed=0.25)
         if self.phase == 2:  # close
             if self.t_phase == 0:
                 self.memo["grasp"] = arm.pos()
