@@ -156,3 +156,39 @@ def test_cli_run_with_tracking_node(dds_domain: int, tmp_path: Path):
     first = np.array(rep["states"][0]["position"][18:])
     last = np.array(rep["states"][-1]["position"][18:])
     assert np.linalg.norm(last - 256) < np.linalg.norm(first - 256)
+
+
+def test_bridge_survives_node_restart(dds_domain: int, tmp_path: Path):
+    """Node 1 sends a chunk and exits; the bridge holds still; node 2 starts and its chunk is executed."""
+    cfg = load_config("pusht")
+    env = make_env(cfg)
+    transport = CycloneTransport()
+    clock = Clock(sim_time=True, period_ns=P)
+    policy = NodePolicy(transport, cfg, env, clock, lockstep_timeout_s=0.3, reset_service=False)
+    obs = env.reset(100001)
+    policy.begin_episode(env, 100001, 0)
+    executed = []
+    for node, x in ((1, 111.0), (2, 222.0)):
+        script = tmp_path / f"s{node}.json"
+        script.write_text(json.dumps([{"after_steps": 0, "joint_names": ["action_x", "action_y"],
+                                       "points": [[x, 100.0], [x, 110.0]]}]))
+        report = tmp_path / f"r{node}.json"
+        proc = _start_fake_node(["--script", str(script), "--stop-after-states", "1", "--duration", "30"], report)
+        try:
+            _wait_matched(policy)
+            for _ in range(2):
+                stamp = clock.now_ns()
+                a = policy.act(env, obs, stamp)
+                executed.append(None if a is None else a.tolist())
+                obs = env.step(a if a is not None else env.hold_action()).obs
+                clock.advance()
+            _finish(proc, report)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        # node gone: the bridge keeps publishing and holds still
+        stamp = clock.now_ns()
+        assert policy.act(env, obs, stamp) is None
+        obs = env.step(env.hold_action()).obs
+        clock.advance()
+    assert executed == [[111.0, 100.0], [111.0, 110.0], [222.0, 100.0], [222.0, 110.0]]
