@@ -265,12 +265,13 @@ def write_video(path: Path, frames: list[np.ndarray], fps: float) -> Path:
     import imageio.v2 as imageio
 
     path.parent.mkdir(parents=True, exist_ok=True)
+    stack = np.stack(frames).astype(np.uint8)
     if path.suffix == ".mp4":
         try:
-            imageio.mimsave(str(path), frames, fps=fps, macro_block_size=1)
+            imageio.mimsave(str(path), stack, fps=fps, macro_block_size=1)
             return path
         except Exception as e:  # noqa: BLE001 - no ffmpeg backend: fall back to GIF
             log.warning("mp4 writing failed (%s); writing a GIF instead", e)
             path = path.with_suffix(".gif")
-    imageio.mimsave(str(path), frames, duration=1.0 / fps, loop=0)
+    imageio.mimsave(str(path), stack, duration=1.0 / fps, loop=0)
     return path
