@@ -90,6 +90,8 @@ class NodePolicy:
         self.executor = ChunkExecutor(env.action_names, env.validate_action, period_ns=clock.period_ns, logger=log)
         self._ep_stats: dict[str, Any] = {}
         self.reset_results: list[str] = []
+        self.min_stamp_ns = 0
+        self.stale_chunks = 0
 
     def call_reset(self) -> str:
         if self.reset_client is None:
@@ -110,6 +112,9 @@ class NodePolicy:
         self.reset_results.append(self.call_reset())
         self.chunk_sub.take()  # drop chunks computed for the previous episode
         self.executor.reset()
+        # chunks still in flight from the previous episode are stamped before this one started
+        self.min_stamp_ns = self.clock.now_ns() - self.clock.period_ns
+        self.stale_chunks = 0
         self._stats0 = asdict(self.executor.stats)
 
     def publish(self, env: SimEnv, obs: Observation, stamp_ns: int) -> None:
@@ -123,6 +128,11 @@ class NodePolicy:
 
     def _drain(self) -> None:
         for msg in self.chunk_sub.take():
+            if msg.stamp_ns < self.min_stamp_ns:
+                self.stale_chunks += 1
+                log.info("ignored action chunk stamped before this episode (%d < %d)", msg.stamp_ns,
+                         self.min_stamp_ns)
+                continue
             self.executor.submit(msg)
 
     def act(self, env: SimEnv, obs: Observation, stamp_ns: int) -> np.ndarray | None:
@@ -139,6 +149,7 @@ class NodePolicy:
         s = asdict(self.executor.stats)
         d = {k: s[k] - self._stats0[k] for k in s if isinstance(s[k], int)}
         d["reset"] = self.reset_results[-1] if self.reset_results else ""
+        d["stale_chunks"] = self.stale_chunks
         return d
 
 
