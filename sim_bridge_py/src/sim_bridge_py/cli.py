@@ -210,4 +210,8 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     for noisy in ("robosuite", "OpenGL"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
-    return int(args.func(args))
+    try:
+        return int(args.func(args))
+    except NotImplementedError as e:
+        log.error("%s", e)
+        return 2
