@@ -88,7 +88,6 @@ class NodePolicy:
         self.chunk_sub = transport.subscription(topics["action_chunk"], "trajectory", QosSpec(**q["action_chunk"]))
         self.reset_client = transport.trigger_client(topics["reset_service"]) if reset_service else None
         self.executor = ChunkExecutor(env.action_names, env.validate_action, period_ns=clock.period_ns, logger=log)
-        self._ep_stats: dict[str, Any] = {}
         self.reset_results: list[str] = []
         self.min_stamp_ns = 0
         self.stale_chunks = 0
