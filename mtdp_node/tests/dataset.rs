@@ -801,3 +801,30 @@ fn layout_names_round_trip_and_unknown_ones_are_named() {
         "{e}"
     );
 }
+
+#[test]
+fn normalizer_is_fitted_on_every_step() {
+    let spec = image_spec(96, 96, "image");
+    let view = View::new(&Layout::PushtImage, &spec, None).unwrap();
+    let b = view.apply(&pusht(&view.source_keys())).unwrap();
+    let n = b.fit_normalizer(NormMode::Limits).unwrap();
+    assert_eq!(
+        n.params.keys().collect::<Vec<_>>(),
+        ["action", "agent_pos", "image"]
+    );
+    // action column 0 is 10 i + 0.5 for i in 0..15: [0.5, 140.5] -> [-1, 1]
+    let a = n.get("action").unwrap();
+    let (scale, offset) = (
+        a.scale.to_vec1::<f32>().unwrap(),
+        a.offset.to_vec1::<f32>().unwrap(),
+    );
+    assert!((scale[0] - 2.0 / 140.0).abs() < 1e-7);
+    assert!((offset[0] - (-1.0 - 0.5 / 70.0)).abs() < 1e-6);
+    // agent_pos column 1 is i + 0.1: [0.1, 14.1]
+    let p = n.get("agent_pos").unwrap().scale.to_vec1::<f32>().unwrap();
+    assert!((p[1] - 2.0 / 14.0).abs() < 1e-6);
+    assert_eq!(
+        n.get("image").unwrap().scale.to_vec1::<f32>().unwrap(),
+        [2.0]
+    );
+}

@@ -13,6 +13,8 @@
 //! - [`numpy_rng`]: numpy's `default_rng(seed).choice(..., replace=False)`, so the split picks the
 //!   same episodes as diffusion_policy's `get_val_mask` / `downsample_mask`.
 //!
+//! [`ReplayBuffer::fit_normalizer`] fits the `LinearNormalizer` as diffusion_policy does (all steps).
+//!
 //! [`DatasetConfig`] ties them together for the trainer: [`DatasetConfig::load`] reads the file,
 //! applies the layout and returns the train and validation [`sequence::SequenceDataset`]s.
 
@@ -31,6 +33,7 @@ use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::config::ObsSpec;
+use crate::normalizer::{Affine, LinearNormalizer, NormMode};
 use crate::{Error, Result};
 
 pub use sequence::{Batch, BatchArray, EpochPlan, SequenceConfig, SequenceDataset, Split};
@@ -236,6 +239,22 @@ impl ReplayBuffer {
         let (v, d) = self.rows_f32(key)?;
         let n = v.len() / d.max(1);
         Ok(Tensor::from_vec(v, (n, d), dev)?)
+    }
+
+    /// diffusion_policy's `get_normalizer`: every non-camera key (observations and `action`)
+    /// fitted on all its rows with `mode`, cameras the fixed [0, 1] -> [-1, 1] map.
+    pub fn fit_normalizer(&self, mode: NormMode) -> Result<LinearNormalizer> {
+        let dev = Device::Cpu;
+        let mut n = LinearNormalizer::default();
+        for (k, a) in &self.arrays {
+            let affine = if a.is_image() {
+                Affine::image(&dev)?
+            } else {
+                Affine::fit(&self.rows_tensor(k, &dev)?, mode)?
+            };
+            n.insert(k.clone(), affine);
+        }
+        Ok(n)
     }
 }
 
