@@ -12,9 +12,11 @@ use rand::rngs::StdRng;
 use rand::SeedableRng;
 
 use mtdp::config::{CameraSpec, LowDimSpec, ObsSpec};
+use mtdp::vision::conv::Conv2d;
 use mtdp::vision::crop::{
     center_crop, center_crop_to_aspect, fit, random_crop, resample_matrix, resize, ResizeMode,
 };
+use mtdp::vision::group_norm::GroupNorm;
 use mtdp::vision::resnet::{feature_map_size, max_pool_3x3_s2};
 use mtdp::vision::spatial_softmax::SpatialSoftmax;
 use mtdp::vision::{ObsEncoder, PoolHead, ResNet18, VisionConfig, VisionNorm};
@@ -90,32 +92,26 @@ fn mean_abs_diff(a: &Tensor, b: &Tensor) -> Result<f32> {
 ///
 /// The fixture's weights (sines of the flat index) make the network extremely ill-conditioned:
 /// its convolutions cancel almost exactly, and a relative input perturbation of 1e-7 (below
-/// one f32 ulp) moves the exact (f64) output by ~1e-3 relative (see
-/// `resnet18_fixture_is_ill_conditioned`). f32 rounding alone therefore moves the output by
-/// about 1e-2 relative, in PyTorch as here: PyTorch's own f32 output differs from the f64
-/// evaluation of the same network by up to 3.8e-2 relative. The 1e-4 tolerance is out of reach
-/// of any f32 implementation that does not repeat PyTorch's summation order; the bounds below
-/// sit a factor ~2 above the measured errors (max 3.0e-2 relative, mean 6.6e-3 absolute) and
-/// far below what any structural mistake gives (GroupNorm eps 1e-6 in place of 1e-5 alone
-/// moves the mean error to 0.1; wrong weights or layers give O(1)).
+/// one f32 ulp) moves the exact output by ~1.6e-3 relative (see
+/// `resnet18_fixture_is_ill_conditioned`). f32 rounding, whose pattern depends on the
+/// summation order of each convolution, therefore moves the output by several 1e-2 relative, in
+/// PyTorch as here. So:
+/// - the network evaluated in f64 (rounding negligible) is compared with PyTorch's f32 output:
+///   their difference is PyTorch's own rounding, measured 3.8e-2 max relative / 7.6e-3 mean
+///   absolute; bound 6e-2 / 1.2e-2;
+/// - the f32 paths (eval: im2col + matmul; train: candle conv2d + composed max pool) are
+///   compared with PyTorch and with the f64 evaluation under bounds ~1.5x their measured
+///   errors (against PyTorch: eval 8.4e-2 / 1.6e-2, train 3.0e-2 / 6.6e-3).
+///
+/// The 1e-4 tolerance is out of reach of any f32 implementation that does not repeat PyTorch's
+/// summation order. Structural mistakes are far outside these bounds (GroupNorm eps 1e-6 in
+/// place of 1e-5 alone gives a mean error of 0.1; wrong weights or layers give O(1)).
 #[test]
 fn resnet18_gn_matches_torchvision() -> Result<()> {
     let fx = resnet_fixture()?;
-    let vb = VarBuilder::from_tensors(fx.weights.clone(), DType::F32, &Device::Cpu);
-    let net = ResNet18::new(VisionNorm::GroupNorm, vb)?;
     let image = &fx.tensors["input.image"];
     let reference = &fx.tensors["output"];
     assert_eq!(image.dims(), &[2, 3, 84, 84]);
-    for train in [false, true] {
-        let out = net.forward_t(image, train)?;
-        assert_eq!(out.dims(), &[2, 512]);
-        let err = max_rel_err(&out, reference)?;
-        let mean = mean_abs_diff(&out, reference)?;
-        println!("resnet18_gn parity f32 (train={train}): max err {err:.3e}, mean abs {mean:.3e}");
-        assert!(err <= 6e-2, "train={train}: max error {err}");
-        assert!(mean <= 1.5e-2, "train={train}: mean abs error {mean}");
-    }
-    // The same network in f64 (no rounding to speak of): as close to PyTorch's f32 result.
     let w64 = fx
         .weights
         .iter()
@@ -130,8 +126,31 @@ fn resnet18_gn_matches_torchvision() -> Result<()> {
         .to_dtype(DType::F32)?;
     let err = max_rel_err(&out64, reference)?;
     let mean = mean_abs_diff(&out64, reference)?;
-    println!("resnet18_gn parity f64: max err {err:.3e}, mean abs {mean:.3e}");
-    assert!(err <= 6e-2 && mean <= 1.5e-2, "f64: {err} / {mean}");
+    println!("resnet18_gn parity, f64 network vs PyTorch: max err {err:.3e}, mean abs {mean:.3e}");
+    assert!(err <= 6e-2 && mean <= 1.2e-2, "f64: {err} / {mean}");
+
+    let vb = VarBuilder::from_tensors(fx.weights.clone(), DType::F32, &Device::Cpu);
+    let net = ResNet18::new(VisionNorm::GroupNorm, vb)?;
+    for train in [false, true] {
+        let out = net.forward_t(image, train)?;
+        assert_eq!(out.dims(), &[2, 512]);
+        let err = max_rel_err(&out, reference)?;
+        let mean = mean_abs_diff(&out, reference)?;
+        let err64 = max_rel_err(&out, &out64)?;
+        let mean64 = mean_abs_diff(&out, &out64)?;
+        println!(
+            "resnet18_gn parity, f32 train={train}: vs PyTorch max err {err:.3e}, mean abs \
+             {mean:.3e}; vs f64 max err {err64:.3e}, mean abs {mean64:.3e}"
+        );
+        assert!(
+            err <= 0.15 && mean <= 2.5e-2,
+            "train={train}: {err} / {mean}"
+        );
+        assert!(
+            err64 <= 0.15 && mean64 <= 2.5e-2,
+            "train={train}: {err64} / {mean64}"
+        );
+    }
     // The feature map the heads see.
     let fmap = net.forward_features(image, false)?;
     assert_eq!(fmap.dims(), &[2, 512, 3, 3]);
@@ -200,6 +219,71 @@ fn resnet18_train_path_equals_eval_on_non_square_images() -> Result<()> {
     assert_eq!(feature_map_size(48, 40), (2, 2));
     let d = (a - b)?.abs()?.max_all()?.to_scalar::<f32>()?;
     assert!(d < 1e-5, "{d}");
+    Ok(())
+}
+
+#[test]
+fn conv_inference_path_equals_candle_conv2d() -> Result<()> {
+    let dev = Device::Cpu;
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+    // (c_in, c_out, kernel, stride, padding, h, w): the ResNet's convolutions, odd sizes too
+    let cases = [
+        (3, 16, 7, 2, 3, 23, 18),
+        (16, 16, 3, 1, 1, 9, 7),
+        (16, 32, 3, 2, 1, 9, 8),
+        (16, 32, 1, 2, 0, 9, 8),
+        (8, 8, 3, 1, 1, 1, 1),
+    ];
+    for (i, &(ci, co, k, s, p, h, w)) in cases.iter().enumerate() {
+        let conv = Conv2d::new(ci, co, k, s, p, vb.pp(format!("c{i}")))?;
+        // a non-contiguous input: a window of a larger batch
+        let big = Tensor::randn(0f32, 1.0, (3, ci, h + 3, w + 2), &dev)?;
+        let x = big.narrow(0, 1, 2)?.narrow(2, 2, h)?.narrow(3, 1, w)?;
+        let fast = conv.forward_t(&x, false)?;
+        let reference = x.conv2d(&conv.weight, p, s, 1, 1)?;
+        assert_eq!(fast.dims(), reference.dims());
+        let scale = reference.abs()?.max_all()?.to_scalar::<f32>()?.max(1.0);
+        let d = (fast - &reference)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(d <= 1e-5 * scale, "case {i}: {d} (scale {scale})");
+        // batch 1 takes the plain matmul branch
+        let one = conv.forward_t(&x.narrow(0, 1, 1)?, false)?;
+        let d = (one - reference.narrow(0, 1, 1)?)?
+            .abs()?
+            .max_all()?
+            .to_scalar::<f32>()?;
+        assert!(d <= 1e-5 * scale, "case {i}, batch 1: {d}");
+    }
+    Ok(())
+}
+
+#[test]
+fn fused_group_norm_equals_composed() -> Result<()> {
+    let dev = Device::Cpu;
+    let mut ts = HashMap::new();
+    let c = 32;
+    ts.insert("weight".to_string(), Tensor::randn(1f32, 0.3, c, &dev)?);
+    ts.insert("bias".to_string(), Tensor::randn(0f32, 0.3, c, &dev)?);
+    let gn = GroupNorm::new(c, 2, VarBuilder::from_tensors(ts, DType::F32, &dev))?;
+    // offset mean and a transposed (non-contiguous) view
+    let x = (Tensor::randn(0f32, 2.0, (3, c, 7, 5), &dev)? + 3.0)?;
+    let xt = x.transpose(2, 3)?;
+    for input in [&x, &xt] {
+        for relu in [false, true] {
+            let fused = gn.forward_t(input, relu, false)?;
+            let composed = gn.forward_t(input, relu, true)?;
+            assert_eq!(fused.dims(), input.dims());
+            let d = (fused - composed)?.abs()?.max_all()?.to_scalar::<f32>()?;
+            assert!(d < 1e-5, "relu={relu}: {d}");
+        }
+    }
+    let y = gn.forward_t(&x, true, false)?;
+    assert!(y.min_all()?.to_scalar::<f32>()? >= 0.0);
+    let err = gn
+        .forward_t(&x.narrow(1, 0, 16)?, false, false)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("32 channels"), "{err}");
     Ok(())
 }
 

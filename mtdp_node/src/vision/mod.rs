@@ -1,11 +1,15 @@
 //! Vision: the image encoder of image-conditioned policies.
 //!
+//! - [`conv`]: the ResNet's convolution (im2col + matmul at inference).
+//! - [`group_norm`]: GroupNorm (fused kernel at inference).
 //! - [`resnet`]: torchvision ResNet-18 trunk with GroupNorm (torchvision weight names).
 //! - [`spatial_softmax`]: the SpatialSoftmax keypoint head (robomimic / LeRobot).
 //! - [`crop`]: random / center crops and resizing of (N, C, H, W) images.
 //! - [`obs_encoder`]: one observation step (cameras + low-dim) -> one feature vector.
 
+pub mod conv;
 pub mod crop;
+pub mod group_norm;
 pub mod obs_encoder;
 pub mod resnet;
 pub mod spatial_softmax;

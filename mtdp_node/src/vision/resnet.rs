@@ -24,135 +24,22 @@
 //! one to one. Fresh weights follow torchvision's init: convs Kaiming-normal (fan-out, ReLU
 //! gain), norms weight 1 and bias 0.
 //!
-//! Every layer here is differentiable. candle's `max_pool2d` has no backward pass unless the
-//! kernel equals the stride, so in training the 3x3 / stride-2 max pool is composed from
-//! `narrow`, `reshape` and `maximum` (same values; see [`max_pool_3x3_s2`]); in evaluation it
-//! uses candle's pooling kernel.
+//! Every layer here is differentiable with `train` set. candle's `max_pool2d` has no backward
+//! pass unless the kernel equals the stride, so in training the 3x3 / stride-2 max pool is
+//! composed from `narrow`, `reshape` and `maximum` (same values; see [`max_pool_3x3_s2`]); in
+//! evaluation it uses candle's pooling kernel. Convolutions: see [`super::conv`] (a faster
+//! im2col + matmul path at inference, candle's `conv2d` in training).
 
 use candle_core::{Tensor, D};
-use candle_nn::{Init, VarBuilder};
+use candle_nn::VarBuilder;
 
+pub use super::conv::Conv2d;
+pub use super::group_norm::GroupNorm;
 use super::VisionNorm;
 use crate::{Error, Result};
 
 /// Channels of the final feature map.
 pub const RESNET18_CHANNELS: usize = 512;
-
-/// A bias-free 2-D convolution (`weight` (C_out, C_in, k, k)).
-#[derive(Clone, Debug)]
-pub struct Conv2d {
-    pub weight: Tensor,
-    pub stride: usize,
-    pub padding: usize,
-}
-
-impl Conv2d {
-    /// Kaiming-normal (fan-out, ReLU gain) weight, as torchvision's ResNet init.
-    pub fn new(
-        c_in: usize,
-        c_out: usize,
-        kernel: usize,
-        stride: usize,
-        padding: usize,
-        vb: VarBuilder,
-    ) -> Result<Self> {
-        let fan_out = (c_out * kernel * kernel) as f64;
-        let init = Init::Randn {
-            mean: 0.0,
-            stdev: (2.0 / fan_out).sqrt(),
-        };
-        let weight = vb.get_with_hints((c_out, c_in, kernel, kernel), "weight", init)?;
-        Ok(Self {
-            weight,
-            stride,
-            padding,
-        })
-    }
-
-    /// With `train`, a strided conv over an input whose height and width leave different
-    /// remainders gets zero rows / columns appended (never read by any window, so the output is
-    /// unchanged): candle 0.11's conv2d backward derives the transposed conv's output padding
-    /// from the height alone and fails on such inputs otherwise.
-    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let k = self.weight.dim(2)?;
-        if train && self.stride > 1 {
-            let (_, _, h, w) = x.dims4()?;
-            let rem = |n: usize| (n + 2 * self.padding).saturating_sub(k) % self.stride;
-            let (rh, rw) = (rem(h), rem(w));
-            if rh != rw {
-                let r = rh.max(rw);
-                let x = x
-                    .pad_with_zeros(2, 0, r - rh)?
-                    .pad_with_zeros(3, 0, r - rw)?;
-                return Ok(x.conv2d(&self.weight, self.padding, self.stride, 1, 1)?);
-            }
-        }
-        Ok(x.conv2d(&self.weight, self.padding, self.stride, 1, 1)?)
-    }
-}
-
-/// `nn.GroupNorm(groups, channels)` over (B, C, ...) inputs, eps 1e-5, affine.
-#[derive(Clone, Debug)]
-pub struct GroupNorm {
-    pub weight: Tensor,
-    pub bias: Tensor,
-    pub groups: usize,
-    pub eps: f64,
-}
-
-impl GroupNorm {
-    pub fn new(channels: usize, groups: usize, vb: VarBuilder) -> Result<Self> {
-        if groups == 0 || channels % groups != 0 {
-            return Err(Error::config(format!(
-                "GroupNorm: {groups} groups do not divide {channels} channels"
-            )));
-        }
-        let weight = vb.get_with_hints(channels, "weight", Init::Const(1.0))?;
-        let bias = vb.get_with_hints(channels, "bias", Init::Const(0.0))?;
-        Ok(Self {
-            weight,
-            bias,
-            groups,
-            eps: 1e-5,
-        })
-    }
-
-    /// The norm the ResNet uses for `channels` channels.
-    pub fn for_resnet(norm: VisionNorm, channels: usize, vb: VarBuilder) -> Result<Self> {
-        match norm {
-            VisionNorm::GroupNorm => Self::new(channels, channels / 16, vb),
-        }
-    }
-
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let dims = x.dims();
-        if dims.len() < 3 {
-            return Err(Error::input(format!(
-                "GroupNorm expects (B, C, ...), got {:?}",
-                x.shape()
-            )));
-        }
-        let (b, c) = (dims[0], dims[1]);
-        if c != self.weight.dim(0)? {
-            return Err(Error::input(format!(
-                "GroupNorm over {} channels got {:?}",
-                self.weight.dim(0)?,
-                x.shape()
-            )));
-        }
-        let n = x.elem_count() / (b * self.groups);
-        let xg = x.reshape((b, self.groups, n))?;
-        let mean = (xg.sum_keepdim(D::Minus1)? / n as f64)?;
-        let xc = xg.broadcast_sub(&mean)?;
-        let var = (xc.sqr()?.sum_keepdim(D::Minus1)? / n as f64)?;
-        let y = xc.broadcast_mul(&(var + self.eps)?.sqrt()?.recip()?)?;
-        let mut shape = vec![1usize; dims.len()];
-        shape[1] = c;
-        let w = self.weight.reshape(shape.as_slice())?;
-        let bias = self.bias.reshape(shape.as_slice())?;
-        Ok(y.reshape(dims)?.broadcast_mul(&w)?.broadcast_add(&bias)?)
-    }
-}
 
 /// torchvision's `BasicBlock` (expansion 1).
 #[derive(Clone, Debug)]
@@ -191,10 +78,14 @@ impl BasicBlock {
     }
 
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let y = self.bn1.forward(&self.conv1.forward_t(x, train)?)?.relu()?;
-        let y = self.bn2.forward(&self.conv2.forward_t(&y, train)?)?;
+        let y = self
+            .bn1
+            .forward_t(&self.conv1.forward_t(x, train)?, true, train)?;
+        let y = self
+            .bn2
+            .forward_t(&self.conv2.forward_t(&y, train)?, false, train)?;
         let identity = match &self.downsample {
-            Some((conv, norm)) => norm.forward(&conv.forward_t(x, train)?)?,
+            Some((conv, norm)) => norm.forward_t(&conv.forward_t(x, train)?, false, train)?,
             None => x.clone(),
         };
         Ok((y + identity)?.relu()?)
@@ -241,7 +132,9 @@ impl ResNet18 {
                 x.shape()
             )));
         }
-        let y = self.bn1.forward(&self.conv1.forward_t(x, train)?)?.relu()?;
+        let y = self
+            .bn1
+            .forward_t(&self.conv1.forward_t(x, train)?, true, train)?;
         let mut y = max_pool_3x3_s2(&y, train)?;
         for blocks in &self.layers {
             for block in blocks {
