@@ -733,30 +733,58 @@ fn obs_encoder_backward_reaches_every_parameter() -> Result<()> {
     Ok(())
 }
 
-/// Forward time of one 84x84 image (run with `--release -- --ignored --nocapture`).
+/// Forward times (run with `-- --ignored --nocapture`; build with optimizations, e.g.
+/// `CARGO_PROFILE_DEV_OPT_LEVEL=3`): ResNet-18 on 84x84 at batch 1 and 2, and a robomimic-like
+/// encoder (2 cameras 84x84 cropped to 76, SpatialSoftmax 32 -> 64, To = 2 samples).
 #[test]
 #[ignore]
 fn resnet18_forward_time_84() -> Result<()> {
+    fn time_ms(mut f: impl FnMut() -> Result<()>) -> Result<(f64, f64)> {
+        for _ in 0..5 {
+            f()?;
+        }
+        let n = 40;
+        let mut times = Vec::with_capacity(n);
+        for _ in 0..n {
+            let t = std::time::Instant::now();
+            f()?;
+            times.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        times.sort_by(|a, b| a.total_cmp(b));
+        Ok((times[n / 2], times[0]))
+    }
     let fx = resnet_fixture()?;
     let vb = VarBuilder::from_tensors(fx.weights, DType::F32, &Device::Cpu);
     let net = ResNet18::new(VisionNorm::GroupNorm, vb)?;
-    let x = fx.tensors["input.image"].narrow(0, 0, 1)?.contiguous()?;
-    for _ in 0..5 {
-        net.forward_t(&x, false)?;
+    for b in [1, 2] {
+        let x = fx.tensors["input.image"].narrow(0, 0, b)?.contiguous()?;
+        let (med, min) = time_ms(|| {
+            net.forward_t(&x, false)?.to_vec2::<f32>()?;
+            Ok(())
+        })?;
+        println!("resnet18 84x84 batch {b}: median {med:.2} ms, min {min:.2} ms");
     }
-    let n = 50;
-    let mut times = Vec::with_capacity(n);
-    for _ in 0..n {
-        let t = std::time::Instant::now();
-        let y = net.forward_t(&x, false)?;
-        y.to_vec2::<f32>()?;
-        times.push(t.elapsed().as_secs_f64() * 1e3);
-    }
-    times.sort_by(|a, b| a.total_cmp(b));
-    println!(
-        "resnet18 84x84 batch 1: median {:.2} ms, min {:.2} ms",
-        times[n / 2],
-        times[0]
+    let mut spec = two_camera_spec(
+        PoolHead::SpatialSoftmax {
+            num_keypoints: 32,
+            out_dim: 64,
+        },
+        false,
     );
+    spec.cameras[1].height = 84;
+    spec.cameras[1].width = 84;
+    spec.cameras[1].crop = Some((76, 76));
+    let enc = ObsEncoder::new(
+        &spec,
+        VarBuilder::from_varmap(&VarMap::new(), DType::F32, &Device::Cpu),
+    )?;
+    let images = rand_images(&spec, 2, 0)?;
+    let low = Tensor::zeros((2, 5), DType::F32, &Device::Cpu)?;
+    let (med, min) = time_ms(|| {
+        enc.forward_t(&images, Some(&low), false, None)?
+            .to_vec2::<f32>()?;
+        Ok(())
+    })?;
+    println!("obs encoder, 2 cameras 84->76, batch 2: median {med:.2} ms, min {min:.2} ms");
     Ok(())
 }

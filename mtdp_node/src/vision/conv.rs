@@ -1,10 +1,12 @@
 //! The bias-free 2-D convolution of the ResNet, with a fast inference path.
 //!
 //! Inference on the CPU (f32 / f64) runs as one `im2col` (a custom op that writes the
-//! (B, C·k·k, H_out·W_out) patch matrix in the (c, kh, kw) order of a PyTorch weight) and one
-//! matmul with the weight viewed as (C_out, C·k·k): no weight repacking per call (candle 0.11's
-//! CPU conv2d repacks the whole kernel on every call, which dominated a batch-1 forward) and no
-//! output transpose. Training, and any other device or dtype, use candle's `conv2d`, which has a
+//! (C·k·k, B·H_out·W_out) patch matrix, rows in the (c, kh, kw) order of a PyTorch weight) and
+//! one matmul with the weight viewed as (C_out, C·k·k): no weight repacking per call (candle
+//! 0.11's CPU conv2d repacks the whole kernel on every call, which dominated a batch-1 forward)
+//! and the weight is read once per batch (the deep layers are bound by reading their weights).
+//! For B > 1 the output is a (B, C_out, H, W) view of the (C_out, B, H, W) result (the next
+//! GroupNorm makes it contiguous). Training, and any other device or dtype, use candle's `conv2d`, which has a
 //! backward pass.
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor};
@@ -59,14 +61,15 @@ impl Conv2d {
                 padding: self.padding,
             };
             let (h_out, w_out) = op.out_size(x)?;
-            let col = x.apply_op1_no_bwd(&op)?; // (B, C_in k k, H_out W_out)
+            let col = x.apply_op1_no_bwd(&op)?; // (C_in k k, B H_out W_out)
             let w = self.weight.reshape((c_out, c_in * k * k))?;
-            let y = if b == 1 {
-                w.matmul(&col.squeeze(0)?)?.unsqueeze(0)?
+            // One matmul for the whole batch: the weight is read once.
+            let y = w.matmul(&col)?; // (C_out, B H_out W_out)
+            return Ok(if b == 1 {
+                y.reshape((1, c_out, h_out, w_out))?
             } else {
-                w.broadcast_matmul(&col)?
-            };
-            return Ok(y.reshape((b, c_out, h_out, w_out))?);
+                y.reshape((c_out, b, h_out, w_out))?.transpose(0, 1)?
+            });
         }
         if train && self.stride > 1 {
             // candle 0.11's conv2d backward derives the transposed conv's output padding from the
@@ -87,8 +90,8 @@ impl Conv2d {
     }
 }
 
-/// Patch extraction: (B, C, H, W) -> (B, C·k·k, H_out·W_out), rows ordered (c, kh, kw), zero
-/// padding. Reads any strided layout.
+/// Patch extraction: (B, C, H, W) -> (C·k·k, B·H_out·W_out), rows ordered (c, kh, kw), columns
+/// (b, y, x); zero padding. Reads any strided layout.
 struct Im2Col {
     k: usize,
     stride: usize,
@@ -129,14 +132,16 @@ impl Im2Col {
         let (k, s, p) = (self.k, self.stride, self.padding as isize);
         let rows = c * k * k;
         let m = h_out * w_out;
-        let mut dst = vec![T::default(); b * rows * m];
+        let cols = b * m;
+        let mut dst = vec![T::default(); rows * cols];
         for bi in 0..b {
             for ci in 0..c {
                 let base = off + bi * st[0] + ci * st[1];
                 for kh in 0..k {
                     for kw in 0..k {
                         let row = (ci * k + kh) * k + kw;
-                        let out = &mut dst[(bi * rows + row) * m..(bi * rows + row + 1) * m];
+                        let start = row * cols + bi * m;
+                        let out = &mut dst[start..start + m];
                         for oy in 0..h_out {
                             let iy = (oy * s + kh) as isize - p;
                             if iy < 0 || iy >= h as isize {
@@ -155,7 +160,7 @@ impl Im2Col {
                 }
             }
         }
-        Ok((dst, Shape::from((b, rows, m))))
+        Ok((dst, Shape::from((rows, cols))))
     }
 }
 

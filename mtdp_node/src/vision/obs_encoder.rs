@@ -13,6 +13,11 @@
 //! The output is the per-camera features concatenated in camera order, then the low-dim
 //! vector (already normalized by the caller): (N, cameras * camera_dim + low_dim).
 //!
+//! `train = true`: random crops and differentiable layers (backprop reaches every parameter).
+//! `train = false`: center crops and the fast inference kernels, which have no backward pass.
+//! With `share_rgb_model`, cameras whose crops have the same size go through the trunk as one
+//! batch (GroupNorm is per sample, so this equals encoding them one by one).
+//!
 //! # Weight names (under the prefix the caller's `VarBuilder` carries, e.g. `obs_encoder`)
 //!
 //! - `obs_nets.<camera>.<torchvision name>` for each camera's trunk (`obs_nets.image.conv1.weight`,
