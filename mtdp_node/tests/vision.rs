@@ -100,9 +100,10 @@ fn mean_abs_diff(a: &Tensor, b: &Tensor) -> Result<f32> {
 /// - the network evaluated in f64 (rounding negligible) is compared with PyTorch's f32 output:
 ///   their difference is PyTorch's own rounding, measured 3.8e-2 max relative / 7.6e-3 mean
 ///   absolute; bound 6e-2 / 1.2e-2;
-/// - the f32 paths (eval: im2col + matmul; train: candle conv2d + composed max pool) are
+/// - the f32 paths (eval: fused kernels; train: composed GroupNorm and max pool) are
 ///   compared with PyTorch and with the f64 evaluation under bounds ~1.5x their measured
-///   errors (against PyTorch: eval 8.4e-2 / 1.6e-2, train 3.0e-2 / 6.6e-3).
+///   errors (against PyTorch: eval 8.4e-2 / 1.6e-2, train 9.3e-2 / 1.7e-2; candle's own
+///   conv2d gave 3.0e-2 / 6.6e-3: the spread is summation order, nothing else).
 ///
 /// The 1e-4 tolerance is out of reach of any f32 implementation that does not repeat PyTorch's
 /// summation order. Structural mistakes are far outside these bounds (GroupNorm eps 1e-6 in
@@ -254,6 +255,39 @@ fn conv_inference_path_equals_candle_conv2d() -> Result<()> {
             .max_all()?
             .to_scalar::<f32>()?;
         assert!(d <= 1e-5 * scale, "case {i}, batch 1: {d}");
+
+        // Training path: same values, and the gradients (im2col's backward is col2im) equal
+        // candle conv2d's. candle's backward needs equal H / W remainders: pad like forward_t.
+        let xv = Var::from_tensor(&x.contiguous()?)?;
+        let wv = Var::from_tensor(&conv.weight)?;
+        let trained = Conv2d {
+            weight: wv.as_tensor().clone(),
+            stride: s,
+            padding: p,
+        };
+        let y = trained.forward_t(xv.as_tensor(), true)?;
+        let probe = Tensor::randn(0f32, 1.0, y.dims(), &dev)?;
+        let g = (&y * &probe)?.sum_all()?.backward()?;
+        let rem = |n: usize| (n + 2 * p - k) % s;
+        let r = rem(h).max(rem(w));
+        let xp = xv
+            .as_tensor()
+            .pad_with_zeros(2, 0, r - rem(h))?
+            .pad_with_zeros(3, 0, r - rem(w))?;
+        let y_ref = xp.conv2d(wv.as_tensor(), p, s, 1, 1)?;
+        let d = (&y - &y_ref)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(d <= 1e-5 * scale, "case {i}, train forward: {d}");
+        let g_ref = (&y_ref * &probe)?.sum_all()?.backward()?;
+        for (what, t) in [("input", xv.as_tensor()), ("weight", wv.as_tensor())] {
+            let a = g.get(t).context("gradient")?;
+            let b = g_ref.get(t).context("reference gradient")?;
+            let scale = b.abs()?.max_all()?.to_scalar::<f32>()?.max(1.0);
+            let d = (a - b)?.abs()?.max_all()?.to_scalar::<f32>()?;
+            assert!(
+                d <= 1e-5 * scale,
+                "case {i}, {what} gradient: {d} (scale {scale})"
+            );
+        }
     }
     Ok(())
 }
@@ -833,5 +867,34 @@ fn resnet18_forward_time_84() -> Result<()> {
         Ok(())
     })?;
     println!("obs encoder, 2 cameras 84->76, batch 2: median {med:.2} ms, min {min:.2} ms");
+    Ok(())
+}
+
+/// Training-step time of the trunk (forward with `train`, backward of a scalar loss) at batch 8
+/// on 76x76 crops (run like `resnet18_forward_time_84`).
+#[test]
+#[ignore]
+fn resnet18_train_step_time_76() -> Result<()> {
+    let dev = Device::Cpu;
+    let varmap = VarMap::new();
+    let net = ResNet18::new(
+        VisionNorm::GroupNorm,
+        VarBuilder::from_varmap(&varmap, DType::F32, &dev),
+    )?;
+    let x = Tensor::rand(0f32, 1.0, (8, 3, 76, 76), &dev)?;
+    let mut best = (f64::INFINITY, f64::INFINITY);
+    for _ in 0..4 {
+        let t = std::time::Instant::now();
+        let y = net.forward_t(&x, true)?;
+        let fwd = t.elapsed().as_secs_f64() * 1e3;
+        let grads = y.sqr()?.mean_all()?.backward()?;
+        let bwd = t.elapsed().as_secs_f64() * 1e3 - fwd;
+        assert!(grads.get(varmap.all_vars()[0].as_tensor()).is_some());
+        best = (best.0.min(fwd), best.1.min(bwd));
+    }
+    println!(
+        "resnet18 train step, batch 8 at 76x76: forward {:.0} ms, backward {:.0} ms (best of 4)",
+        best.0, best.1
+    );
     Ok(())
 }

@@ -1,4 +1,4 @@
-//! The bias-free 2-D convolution of the ResNet, with a fast inference path.
+//! The bias-free 2-D convolution of the ResNet: im2col + matmul on the CPU.
 //!
 //! Inference on the CPU (f32 / f64) runs as one `im2col` (a custom op that writes the
 //! (C·k·k, B·H_out·W_out) patch matrix, rows in the (c, kh, kw) order of a PyTorch weight) and
@@ -6,8 +6,11 @@
 //! 0.11's CPU conv2d repacks the whole kernel on every call, which dominated a batch-1 forward)
 //! and the weight is read once per batch (the deep layers are bound by reading their weights).
 //! For B > 1 the output is a (B, C_out, H, W) view of the (C_out, B, H, W) result (the next
-//! GroupNorm makes it contiguous). Training, and any other device or dtype, use candle's `conv2d`, which has a
-//! backward pass.
+//! GroupNorm makes it contiguous).
+//!
+//! Training uses the same two steps: the matmul's backward is candle's, the im2col's is a
+//! col2im (scatter-add of the patch gradients), several times faster than candle 0.11's conv2d
+//! backward (a transposed conv). Other devices and dtypes fall back to candle's `conv2d`.
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor};
 use candle_nn::{Init, VarBuilder};
@@ -45,11 +48,10 @@ impl Conv2d {
         })
     }
 
-    /// (B, C_in, H, W) -> (B, C_out, H_out, W_out).
+    /// (B, C_in, H, W) -> (B, C_out, H_out, W_out); differentiable only with `train`.
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let (c_out, c_in, k, _) = self.weight.dims4()?;
-        if !train
-            && x.device().is_cpu()
+        if x.device().is_cpu()
             && matches!(x.dtype(), DType::F32 | DType::F64)
             && x.dtype() == self.weight.dtype()
             && self.weight.is_contiguous()
@@ -61,7 +63,12 @@ impl Conv2d {
                 padding: self.padding,
             };
             let (h_out, w_out) = op.out_size(x)?;
-            let col = x.apply_op1_no_bwd(&op)?; // (C_in k k, B H_out W_out)
+            // (C_in k k, B H_out W_out); in training its backward is col2im.
+            let col = if train {
+                x.apply_op1(op)?
+            } else {
+                x.apply_op1_no_bwd(&op)?
+            };
             let w = self.weight.reshape((c_out, c_in * k * k))?;
             // One matmul for the whole batch: the weight is read once.
             let y = w.matmul(&col)?; // (C_out, B H_out W_out)
@@ -92,6 +99,7 @@ impl Conv2d {
 
 /// Patch extraction: (B, C, H, W) -> (C·k·k, B·H_out·W_out), rows ordered (c, kh, kw), columns
 /// (b, y, x); zero padding. Reads any strided layout.
+#[derive(Clone, Copy, Debug)]
 struct Im2Col {
     k: usize,
     stride: usize,
@@ -187,6 +195,99 @@ impl CustomOp1 for Im2Col {
                 Ok((CpuStorage::F64(d), s))
             }
             _ => candle_core::bail!("im2col: only f32 and f64 are supported"),
+        }
+    }
+
+    fn bwd(
+        &self,
+        arg: &Tensor,
+        _res: &Tensor,
+        grad_res: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        let (b, c, h, w) = arg.dims4()?;
+        let op = Col2Im {
+            im2col: *self,
+            dims: (b, c, h, w),
+        };
+        Ok(Some(grad_res.contiguous()?.apply_op1_no_bwd(&op)?))
+    }
+}
+
+/// The adjoint of [`Im2Col`]: (C·k·k, B·H_out·W_out) -> (B, C, H, W), summing every patch
+/// entry back onto the pixel it came from (the gradient of the patch extraction).
+struct Col2Im {
+    im2col: Im2Col,
+    dims: (usize, usize, usize, usize),
+}
+
+impl Col2Im {
+    fn run<T: candle_core::WithDType>(
+        &self,
+        src: &[T],
+        layout: &Layout,
+    ) -> candle_core::Result<Vec<T>> {
+        let (b, c, h, w) = self.dims;
+        let Im2Col {
+            k,
+            stride: s,
+            padding,
+        } = self.im2col;
+        let p = padding as isize;
+        let (h_out, w_out) = self.im2col.out_hw(h, w)?;
+        let m = h_out * w_out;
+        let cols = b * m;
+        let src = match layout.contiguous_offsets() {
+            Some((start, end)) if end - start == c * k * k * cols => &src[start..end],
+            _ => candle_core::bail!(
+                "col2im: expected a contiguous ({}, {cols}) input",
+                c * k * k
+            ),
+        };
+        let mut dst = vec![T::zero(); b * c * h * w];
+        for bi in 0..b {
+            for ci in 0..c {
+                let img = &mut dst[(bi * c + ci) * h * w..(bi * c + ci + 1) * h * w];
+                for kh in 0..k {
+                    for kw in 0..k {
+                        let row = (ci * k + kh) * k + kw;
+                        let start = row * cols + bi * m;
+                        let g = &src[start..start + m];
+                        for oy in 0..h_out {
+                            let iy = (oy * s + kh) as isize - p;
+                            if iy < 0 || iy >= h as isize {
+                                continue;
+                            }
+                            let img_row = &mut img[iy as usize * w..(iy as usize + 1) * w];
+                            for ox in 0..w_out {
+                                let ix = (ox * s + kw) as isize - p;
+                                if ix >= 0 && ix < w as isize {
+                                    img_row[ix as usize] += g[oy * w_out + ox];
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        Ok(dst)
+    }
+}
+
+impl CustomOp1 for Col2Im {
+    fn name(&self) -> &'static str {
+        "vision-col2im"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &CpuStorage,
+        layout: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let shape = Shape::from(self.dims);
+        match storage {
+            CpuStorage::F32(v) => Ok((CpuStorage::F32(self.run(v, layout)?), shape)),
+            CpuStorage::F64(v) => Ok((CpuStorage::F64(self.run(v, layout)?), shape)),
+            _ => candle_core::bail!("col2im: only f32 and f64 are supported"),
         }
     }
 }

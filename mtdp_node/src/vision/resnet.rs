@@ -27,8 +27,8 @@
 //! Every layer here is differentiable with `train` set. candle's `max_pool2d` has no backward
 //! pass unless the kernel equals the stride, so in training the 3x3 / stride-2 max pool is
 //! composed from `narrow`, `reshape` and `maximum` (same values; see [`max_pool_3x3_s2`]); in
-//! evaluation it uses candle's pooling kernel. Convolutions: see [`super::conv`] (a faster
-//! im2col + matmul path at inference, candle's `conv2d` in training); norms: see
+//! evaluation it uses candle's pooling kernel. Convolutions: see [`super::conv`] (im2col +
+//! matmul, with a col2im backward in training); norms: see
 //! [`super::group_norm`]. The inference kernels (`train = false`) have no backward pass: pass
 //! `train = true` whenever gradients are needed.
 
