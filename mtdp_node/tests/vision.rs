@@ -12,9 +12,12 @@ use rand::rngs::StdRng;
 use rand::SeedableRng;
 
 use mtdp::config::{CameraSpec, LowDimSpec, ObsSpec};
+use mtdp::vision::conv::Conv2d;
 use mtdp::vision::crop::{
     center_crop, center_crop_to_aspect, fit, random_crop, resample_matrix, resize, ResizeMode,
 };
+use mtdp::vision::group_norm::GroupNorm;
+use mtdp::vision::image::{fit_to_camera, frame_to_tensor, PixelFormat};
 use mtdp::vision::resnet::{feature_map_size, max_pool_3x3_s2};
 use mtdp::vision::spatial_softmax::SpatialSoftmax;
 use mtdp::vision::{ObsEncoder, PoolHead, ResNet18, VisionConfig, VisionNorm};
@@ -90,32 +93,27 @@ fn mean_abs_diff(a: &Tensor, b: &Tensor) -> Result<f32> {
 ///
 /// The fixture's weights (sines of the flat index) make the network extremely ill-conditioned:
 /// its convolutions cancel almost exactly, and a relative input perturbation of 1e-7 (below
-/// one f32 ulp) moves the exact (f64) output by ~1e-3 relative (see
-/// `resnet18_fixture_is_ill_conditioned`). f32 rounding alone therefore moves the output by
-/// about 1e-2 relative, in PyTorch as here: PyTorch's own f32 output differs from the f64
-/// evaluation of the same network by up to 3.8e-2 relative. The 1e-4 tolerance is out of reach
-/// of any f32 implementation that does not repeat PyTorch's summation order; the bounds below
-/// sit a factor ~2 above the measured errors (max 3.0e-2 relative, mean 6.6e-3 absolute) and
-/// far below what any structural mistake gives (GroupNorm eps 1e-6 in place of 1e-5 alone
-/// moves the mean error to 0.1; wrong weights or layers give O(1)).
+/// one f32 ulp) moves the exact output by ~1.6e-3 relative (see
+/// `resnet18_fixture_is_ill_conditioned`). f32 rounding, whose pattern depends on the
+/// summation order of each convolution, therefore moves the output by several 1e-2 relative, in
+/// PyTorch as here. So:
+/// - the network evaluated in f64 (rounding negligible) is compared with PyTorch's f32 output:
+///   their difference is PyTorch's own rounding, measured 3.8e-2 max relative / 7.6e-3 mean
+///   absolute; bound 6e-2 / 1.2e-2;
+/// - the f32 paths (eval: fused kernels; train: composed GroupNorm and max pool) are
+///   compared with PyTorch and with the f64 evaluation under bounds ~1.5x their measured
+///   errors (against PyTorch: eval 8.4e-2 / 1.6e-2, train 9.3e-2 / 1.7e-2; candle's own
+///   conv2d gave 3.0e-2 / 6.6e-3: the spread is summation order, nothing else).
+///
+/// The 1e-4 tolerance is out of reach of any f32 implementation that does not repeat PyTorch's
+/// summation order. Structural mistakes are far outside these bounds (GroupNorm eps 1e-6 in
+/// place of 1e-5 alone gives a mean error of 0.1; wrong weights or layers give O(1)).
 #[test]
 fn resnet18_gn_matches_torchvision() -> Result<()> {
     let fx = resnet_fixture()?;
-    let vb = VarBuilder::from_tensors(fx.weights.clone(), DType::F32, &Device::Cpu);
-    let net = ResNet18::new(VisionNorm::GroupNorm, vb)?;
     let image = &fx.tensors["input.image"];
     let reference = &fx.tensors["output"];
     assert_eq!(image.dims(), &[2, 3, 84, 84]);
-    for train in [false, true] {
-        let out = net.forward_t(image, train)?;
-        assert_eq!(out.dims(), &[2, 512]);
-        let err = max_rel_err(&out, reference)?;
-        let mean = mean_abs_diff(&out, reference)?;
-        println!("resnet18_gn parity f32 (train={train}): max err {err:.3e}, mean abs {mean:.3e}");
-        assert!(err <= 6e-2, "train={train}: max error {err}");
-        assert!(mean <= 1.5e-2, "train={train}: mean abs error {mean}");
-    }
-    // The same network in f64 (no rounding to speak of): as close to PyTorch's f32 result.
     let w64 = fx
         .weights
         .iter()
@@ -130,8 +128,31 @@ fn resnet18_gn_matches_torchvision() -> Result<()> {
         .to_dtype(DType::F32)?;
     let err = max_rel_err(&out64, reference)?;
     let mean = mean_abs_diff(&out64, reference)?;
-    println!("resnet18_gn parity f64: max err {err:.3e}, mean abs {mean:.3e}");
-    assert!(err <= 6e-2 && mean <= 1.5e-2, "f64: {err} / {mean}");
+    println!("resnet18_gn parity, f64 network vs PyTorch: max err {err:.3e}, mean abs {mean:.3e}");
+    assert!(err <= 6e-2 && mean <= 1.2e-2, "f64: {err} / {mean}");
+
+    let vb = VarBuilder::from_tensors(fx.weights.clone(), DType::F32, &Device::Cpu);
+    let net = ResNet18::new(VisionNorm::GroupNorm, vb)?;
+    for train in [false, true] {
+        let out = net.forward_t(image, train)?;
+        assert_eq!(out.dims(), &[2, 512]);
+        let err = max_rel_err(&out, reference)?;
+        let mean = mean_abs_diff(&out, reference)?;
+        let err64 = max_rel_err(&out, &out64)?;
+        let mean64 = mean_abs_diff(&out, &out64)?;
+        println!(
+            "resnet18_gn parity, f32 train={train}: vs PyTorch max err {err:.3e}, mean abs \
+             {mean:.3e}; vs f64 max err {err64:.3e}, mean abs {mean64:.3e}"
+        );
+        assert!(
+            err <= 0.15 && mean <= 2.5e-2,
+            "train={train}: {err} / {mean}"
+        );
+        assert!(
+            err64 <= 0.15 && mean64 <= 2.5e-2,
+            "train={train}: {err64} / {mean64}"
+        );
+    }
     // The feature map the heads see.
     let fmap = net.forward_features(image, false)?;
     assert_eq!(fmap.dims(), &[2, 512, 3, 3]);
@@ -200,6 +221,104 @@ fn resnet18_train_path_equals_eval_on_non_square_images() -> Result<()> {
     assert_eq!(feature_map_size(48, 40), (2, 2));
     let d = (a - b)?.abs()?.max_all()?.to_scalar::<f32>()?;
     assert!(d < 1e-5, "{d}");
+    Ok(())
+}
+
+#[test]
+fn conv_inference_path_equals_candle_conv2d() -> Result<()> {
+    let dev = Device::Cpu;
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+    // (c_in, c_out, kernel, stride, padding, h, w): the ResNet's convolutions, odd sizes too
+    let cases = [
+        (3, 16, 7, 2, 3, 23, 18),
+        (16, 16, 3, 1, 1, 9, 7),
+        (16, 32, 3, 2, 1, 9, 8),
+        (16, 32, 1, 2, 0, 9, 8),
+        (8, 8, 3, 1, 1, 1, 1),
+    ];
+    for (i, &(ci, co, k, s, p, h, w)) in cases.iter().enumerate() {
+        let conv = Conv2d::new(ci, co, k, s, p, vb.pp(format!("c{i}")))?;
+        // a non-contiguous input: a window of a larger batch
+        let big = Tensor::randn(0f32, 1.0, (3, ci, h + 3, w + 2), &dev)?;
+        let x = big.narrow(0, 1, 2)?.narrow(2, 2, h)?.narrow(3, 1, w)?;
+        let fast = conv.forward_t(&x, false)?;
+        let reference = x.conv2d(&conv.weight, p, s, 1, 1)?;
+        assert_eq!(fast.dims(), reference.dims());
+        let scale = reference.abs()?.max_all()?.to_scalar::<f32>()?.max(1.0);
+        let d = (fast - &reference)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(d <= 1e-5 * scale, "case {i}: {d} (scale {scale})");
+        // batch 1 takes the plain matmul branch
+        let one = conv.forward_t(&x.narrow(0, 1, 1)?, false)?;
+        let d = (one - reference.narrow(0, 1, 1)?)?
+            .abs()?
+            .max_all()?
+            .to_scalar::<f32>()?;
+        assert!(d <= 1e-5 * scale, "case {i}, batch 1: {d}");
+
+        // Training path: same values, and the gradients (im2col's backward is col2im) equal
+        // candle conv2d's. candle's backward needs equal H / W remainders: pad like forward_t.
+        let xv = Var::from_tensor(&x.contiguous()?)?;
+        let wv = Var::from_tensor(&conv.weight)?;
+        let trained = Conv2d {
+            weight: wv.as_tensor().clone(),
+            stride: s,
+            padding: p,
+        };
+        let y = trained.forward_t(xv.as_tensor(), true)?;
+        let probe = Tensor::randn(0f32, 1.0, y.dims(), &dev)?;
+        let g = (&y * &probe)?.sum_all()?.backward()?;
+        let rem = |n: usize| (n + 2 * p - k) % s;
+        let r = rem(h).max(rem(w));
+        let xp = xv
+            .as_tensor()
+            .pad_with_zeros(2, 0, r - rem(h))?
+            .pad_with_zeros(3, 0, r - rem(w))?;
+        let y_ref = xp.conv2d(wv.as_tensor(), p, s, 1, 1)?;
+        let d = (&y - &y_ref)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(d <= 1e-5 * scale, "case {i}, train forward: {d}");
+        let g_ref = (&y_ref * &probe)?.sum_all()?.backward()?;
+        for (what, t) in [("input", xv.as_tensor()), ("weight", wv.as_tensor())] {
+            let a = g.get(t).context("gradient")?;
+            let b = g_ref.get(t).context("reference gradient")?;
+            let scale = b.abs()?.max_all()?.to_scalar::<f32>()?.max(1.0);
+            let d = (a - b)?.abs()?.max_all()?.to_scalar::<f32>()?;
+            assert!(
+                d <= 1e-5 * scale,
+                "case {i}, {what} gradient: {d} (scale {scale})"
+            );
+        }
+    }
+    Ok(())
+}
+
+#[test]
+fn fused_group_norm_equals_composed() -> Result<()> {
+    let dev = Device::Cpu;
+    let mut ts = HashMap::new();
+    let c = 32;
+    ts.insert("weight".to_string(), Tensor::randn(1f32, 0.3, c, &dev)?);
+    ts.insert("bias".to_string(), Tensor::randn(0f32, 0.3, c, &dev)?);
+    let gn = GroupNorm::new(c, 2, VarBuilder::from_tensors(ts, DType::F32, &dev))?;
+    // offset mean and a transposed (non-contiguous) view
+    let x = (Tensor::randn(0f32, 2.0, (3, c, 7, 5), &dev)? + 3.0)?;
+    let xt = x.transpose(2, 3)?;
+    for input in [&x, &xt] {
+        for relu in [false, true] {
+            let fused = gn.forward_t(input, relu, false)?;
+            let composed = gn.forward_t(input, relu, true)?;
+            assert_eq!(fused.dims(), input.dims());
+            let d = (fused - composed)?.abs()?.max_all()?.to_scalar::<f32>()?;
+            assert!(d < 1e-5, "relu={relu}: {d}");
+        }
+    }
+    let y = gn.forward_t(&x, true, false)?;
+    assert!(y.min_all()?.to_scalar::<f32>()? >= 0.0);
+    let err = gn
+        .forward_t(&x.narrow(1, 0, 16)?, false, false)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("32 channels"), "{err}");
     Ok(())
 }
 
@@ -367,6 +486,52 @@ fn resize_bilinear_area_and_fit() -> Result<()> {
     assert_eq!(
         fit(&ones, 96, 96, ResizeMode::Area)?.dims(),
         &[1, 3, 96, 96]
+    );
+    Ok(())
+}
+
+#[test]
+fn frames_become_rgb_tensors_at_the_camera_size() -> Result<()> {
+    let dev = Device::Cpu;
+    // 2x3 bgr8 frame with a padded row step of 10 bytes
+    let mut data = vec![0u8; 2 * 10];
+    for y in 0..2 {
+        for x in 0..3 {
+            let p = y * 10 + x * 3;
+            data[p] = 10 * (y * 3 + x) as u8; // B
+            data[p + 1] = 100; // G
+            data[p + 2] = 255; // R
+        }
+    }
+    let t = frame_to_tensor(&data, 2, 3, 10, PixelFormat::from_ros("bgr8")?, &dev)?;
+    assert_eq!(t.dims(), &[1, 3, 2, 3]);
+    let v = t.squeeze(0)?.to_vec3::<f32>()?;
+    assert_eq!(v[0], vec![vec![1.0; 3]; 2]); // R
+    assert_eq!(v[1][1][2], 100.0 / 255.0); // G
+    assert_eq!(v[2][1][2], 50.0 / 255.0); // B of pixel (1, 2)
+    let mono = frame_to_tensor(&[0, 51, 255, 102], 2, 2, 2, PixelFormat::Mono8, &dev)?;
+    let m = mono.squeeze(0)?.to_vec3::<f32>()?;
+    assert_eq!(m[0], m[2]);
+    assert_eq!(m[1][0][1], 0.2);
+    let err = frame_to_tensor(&data[..15], 2, 3, 10, PixelFormat::Bgr8, &dev)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("needs 19 bytes"), "{err}");
+    assert!(PixelFormat::from_ros("yuv422").is_err());
+    // a 640x480 camera for a checkpoint trained on 96x96
+    let cam = CameraSpec {
+        name: "image".into(),
+        height: 96,
+        width: 96,
+        crop: Some((84, 84)),
+    };
+    let frame = Tensor::rand(0f32, 1.0, (1, 3, 480, 640), &dev)?;
+    let fitted = fit_to_camera(&frame, &cam, ResizeMode::Area)?;
+    assert_eq!(fitted.dims(), &[1, 3, 96, 96]);
+    let same = Tensor::rand(0f32, 1.0, (2, 3, 96, 96), &dev)?;
+    assert_eq!(
+        fit_to_camera(&same, &cam, ResizeMode::Area)?.dims(),
+        &[2, 3, 96, 96]
     );
     Ok(())
 }
@@ -649,30 +814,87 @@ fn obs_encoder_backward_reaches_every_parameter() -> Result<()> {
     Ok(())
 }
 
-/// Forward time of one 84x84 image (run with `--release -- --ignored --nocapture`).
+/// Forward times (run with `-- --ignored --nocapture`; build with optimizations, e.g.
+/// `CARGO_PROFILE_DEV_OPT_LEVEL=3`): ResNet-18 on 84x84 at batch 1 and 2, and a robomimic-like
+/// encoder (2 cameras 84x84 cropped to 76, SpatialSoftmax 32 -> 64, To = 2 samples).
 #[test]
 #[ignore]
 fn resnet18_forward_time_84() -> Result<()> {
+    fn time_ms(mut f: impl FnMut() -> Result<()>) -> Result<(f64, f64)> {
+        for _ in 0..5 {
+            f()?;
+        }
+        let n = 40;
+        let mut times = Vec::with_capacity(n);
+        for _ in 0..n {
+            let t = std::time::Instant::now();
+            f()?;
+            times.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        times.sort_by(|a, b| a.total_cmp(b));
+        Ok((times[n / 2], times[0]))
+    }
     let fx = resnet_fixture()?;
     let vb = VarBuilder::from_tensors(fx.weights, DType::F32, &Device::Cpu);
     let net = ResNet18::new(VisionNorm::GroupNorm, vb)?;
-    let x = fx.tensors["input.image"].narrow(0, 0, 1)?.contiguous()?;
-    for _ in 0..5 {
-        net.forward_t(&x, false)?;
+    for b in [1, 2] {
+        let x = fx.tensors["input.image"].narrow(0, 0, b)?.contiguous()?;
+        let (med, min) = time_ms(|| {
+            net.forward_t(&x, false)?.to_vec2::<f32>()?;
+            Ok(())
+        })?;
+        println!("resnet18 84x84 batch {b}: median {med:.2} ms, min {min:.2} ms");
     }
-    let n = 50;
-    let mut times = Vec::with_capacity(n);
-    for _ in 0..n {
+    let mut spec = two_camera_spec(
+        PoolHead::SpatialSoftmax {
+            num_keypoints: 32,
+            out_dim: 64,
+        },
+        false,
+    );
+    spec.cameras[1].height = 84;
+    spec.cameras[1].width = 84;
+    spec.cameras[1].crop = Some((76, 76));
+    let enc = ObsEncoder::new(
+        &spec,
+        VarBuilder::from_varmap(&VarMap::new(), DType::F32, &Device::Cpu),
+    )?;
+    let images = rand_images(&spec, 2, 0)?;
+    let low = Tensor::zeros((2, 5), DType::F32, &Device::Cpu)?;
+    let (med, min) = time_ms(|| {
+        enc.forward_t(&images, Some(&low), false, None)?
+            .to_vec2::<f32>()?;
+        Ok(())
+    })?;
+    println!("obs encoder, 2 cameras 84->76, batch 2: median {med:.2} ms, min {min:.2} ms");
+    Ok(())
+}
+
+/// Training-step time of the trunk (forward with `train`, backward of a scalar loss) at batch 8
+/// on 76x76 crops (run like `resnet18_forward_time_84`).
+#[test]
+#[ignore]
+fn resnet18_train_step_time_76() -> Result<()> {
+    let dev = Device::Cpu;
+    let varmap = VarMap::new();
+    let net = ResNet18::new(
+        VisionNorm::GroupNorm,
+        VarBuilder::from_varmap(&varmap, DType::F32, &dev),
+    )?;
+    let x = Tensor::rand(0f32, 1.0, (8, 3, 76, 76), &dev)?;
+    let mut best = (f64::INFINITY, f64::INFINITY);
+    for _ in 0..4 {
         let t = std::time::Instant::now();
-        let y = net.forward_t(&x, false)?;
-        y.to_vec2::<f32>()?;
-        times.push(t.elapsed().as_secs_f64() * 1e3);
+        let y = net.forward_t(&x, true)?;
+        let fwd = t.elapsed().as_secs_f64() * 1e3;
+        let grads = y.sqr()?.mean_all()?.backward()?;
+        let bwd = t.elapsed().as_secs_f64() * 1e3 - fwd;
+        assert!(grads.get(varmap.all_vars()[0].as_tensor()).is_some());
+        best = (best.0.min(fwd), best.1.min(bwd));
     }
-    times.sort_by(|a, b| a.total_cmp(b));
     println!(
-        "resnet18 84x84 batch 1: median {:.2} ms, min {:.2} ms",
-        times[n / 2],
-        times[0]
+        "resnet18 train step, batch 8 at 76x76: forward {:.0} ms, backward {:.0} ms (best of 4)",
+        best.0, best.1
     );
     Ok(())
 }
