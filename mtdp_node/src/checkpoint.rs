@@ -227,3 +227,137 @@ pub fn strict_var_builder(
         device.clone(),
     )
 }
+
+/// A VarBuilder backend that creates fresh variables in a [`VarMap`](candle_nn::VarMap) with
+/// a seeded RNG, so that initialisation (and with it training) is reproducible.
+struct SeededInit {
+    varmap: candle_nn::VarMap,
+    rng: Mutex<rand::rngs::StdRng>,
+}
+
+fn init_values(init: candle_nn::Init, shape: &Shape, rng: &mut rand::rngs::StdRng) -> Vec<f32> {
+    use candle_nn::init::{FanInOut, NormalOrUniform};
+    use rand::Rng;
+    use rand_distr::StandardNormal;
+    let n = shape.elem_count();
+    let normal = |rng: &mut rand::rngs::StdRng, mean: f64, std: f64| -> Vec<f32> {
+        (0..n)
+            .map(|_| (mean + std * rng.sample::<f64, _>(StandardNormal)) as f32)
+            .collect()
+    };
+    let uniform = |rng: &mut rand::rngs::StdRng, lo: f64, up: f64| -> Vec<f32> {
+        (0..n).map(|_| rng.gen_range(lo..=up) as f32).collect()
+    };
+    match init {
+        candle_nn::Init::Const(v) => vec![v as f32; n],
+        candle_nn::Init::Randn { mean, stdev } => normal(rng, mean, stdev),
+        candle_nn::Init::Uniform { lo, up } => uniform(rng, lo, up),
+        candle_nn::Init::Kaiming {
+            dist,
+            fan,
+            non_linearity,
+        } => {
+            let fan = match fan {
+                FanInOut::FanIn => FanInOut::FanIn.for_shape(shape),
+                FanInOut::FanOut => FanInOut::FanOut.for_shape(shape),
+            };
+            let std = non_linearity.gain() / (fan.max(1) as f64).sqrt();
+            match dist {
+                NormalOrUniform::Uniform => {
+                    let b = 3f64.sqrt() * std;
+                    uniform(rng, -b, b)
+                }
+                NormalOrUniform::Normal => normal(rng, 0.0, std),
+            }
+        }
+    }
+}
+
+impl SimpleBackend for SeededInit {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        h: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let mut data = self
+            .varmap
+            .data()
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
+        if let Some(v) = data.get(name) {
+            if v.shape() != &s {
+                candle_core::bail!(
+                    "variable `{name}` requested with shape {:?}, exists with {:?}",
+                    s.dims(),
+                    v.dims()
+                );
+            }
+            return Ok(v.as_tensor().clone());
+        }
+        let values = {
+            let mut rng = self
+                .rng
+                .lock()
+                .map_err(|_| candle_core::Error::Msg("rng lock poisoned".into()))?;
+            init_values(h, &s, &mut rng)
+        };
+        let t = Tensor::from_vec(values, s, dev)?.to_dtype(dtype)?;
+        let var = candle_core::Var::from_tensor(&t)?;
+        data.insert(name.to_string(), var.clone());
+        Ok(var.as_tensor().clone())
+    }
+
+    fn get_unchecked(
+        &self,
+        name: &str,
+        _dtype: DType,
+        _dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let data = self
+            .varmap
+            .data()
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
+        match data.get(name) {
+            Some(v) => Ok(v.as_tensor().clone()),
+            None => candle_core::bail!("variable `{name}` does not exist"),
+        }
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.varmap
+            .data()
+            .lock()
+            .map(|d| d.contains_key(name))
+            .unwrap_or(false)
+    }
+}
+
+/// A VarBuilder that creates trainable variables in `varmap`, initialised from `seed`.
+/// Variables that already exist in `varmap` are reused (shapes must agree).
+pub fn seeded_var_builder(
+    varmap: &candle_nn::VarMap,
+    seed: u64,
+    device: &Device,
+) -> VarBuilder<'static> {
+    use rand::SeedableRng;
+    let backend = SeededInit {
+        varmap: varmap.clone(),
+        rng: Mutex::new(rand::rngs::StdRng::seed_from_u64(seed)),
+    };
+    VarBuilder::from_backend(Box::new(backend), DType::F32, device.clone())
+}
+
+/// Plain (non-variable) copies of every tensor of `varmap`, sorted by name.
+pub fn varmap_tensors(varmap: &candle_nn::VarMap) -> Result<BTreeMap<String, Tensor>> {
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| Error::config("VarMap lock poisoned"))?;
+    data.iter()
+        .map(|(k, v)| Ok((k.clone(), v.as_tensor().detach().copy()?)))
+        .collect()
+}

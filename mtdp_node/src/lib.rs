@@ -13,6 +13,7 @@
 //! - [`checkpoint`]: the self-describing safetensors checkpoint.
 //! - [`import_dp`]: reading diffusion_policy `.ckpt` files without executing pickled code.
 
+pub mod bench;
 pub mod checkpoint;
 pub mod config;
 pub mod dataset;
@@ -23,6 +24,8 @@ pub mod model;
 pub mod nn;
 pub mod normalizer;
 pub mod policy;
+pub mod presets;
+pub mod train;
 pub mod vision;
 
 pub use error::{Error, Result};

@@ -2,22 +2,32 @@
 //!
 //! [`Policy`] ties the pieces together: observation encoding (images through the vision
 //! encoder, low-dim vectors through the normalizer), the noise network, the sampler and the
-//! action un-normalization. The same code computes the training loss ([`Policy::loss`]).
+//! action un-normalization. The same code computes the training loss ([`Policy::loss`]), so
+//! what is trained is exactly what is deployed.
 
 use std::collections::BTreeMap;
+use std::path::Path;
 
-use candle_core::Tensor;
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rand_distr::StandardNormal;
 
+use crate::checkpoint::{seeded_var_builder, strict_var_builder, Checkpoint, StrictWeights};
 use crate::config::PolicyConfig;
-use crate::diffusion::SamplerSpec;
-use crate::Result;
+use crate::diffusion::{make_sampler, NoiseSchedule, PredictionType, SamplerSpec};
+use crate::model::NoiseModel;
+use crate::normalizer::LinearNormalizer;
+use crate::vision::obs_encoder::ObsEncoder;
+use crate::{Error, Result};
 
 /// A batch of observation windows.
 #[derive(Clone, Debug, Default)]
 pub struct ObsBatch {
-    /// Per camera name: (B, To, 3, H, W) f32 in [0, 1], H x W the camera's configured size.
+    /// Per camera name: (B, T, 3, H, W) f32 in [0, 1], H x W the camera's configured size.
     pub images: BTreeMap<String, Tensor>,
-    /// Per low-dim key: (B, To, dim) in the raw (unnormalized) units.
+    /// Per low-dim key: (B, T, dim) in the raw (unnormalized) units.
     pub low_dim: BTreeMap<String, Tensor>,
 }
 
@@ -41,23 +51,329 @@ pub struct ActionChunk {
     pub action_pred: Tensor,
 }
 
-/// A loaded policy, ready to predict.
+/// A policy, ready to predict (and, built over a `VarMap`, to train).
 pub struct Policy {
     cfg: PolicyConfig,
+    model: Box<dyn NoiseModel>,
+    obs_encoder: Option<ObsEncoder>,
+    normalizer: LinearNormalizer,
+    schedule: NoiseSchedule,
+    device: Device,
+}
+
+/// Standard-normal tensor of `shape` drawn from `rng` (reproducible for a seed).
+pub fn randn(rng: &mut impl Rng, shape: &[usize], device: &Device) -> Result<Tensor> {
+    let n: usize = shape.iter().product();
+    let v: Vec<f32> = (0..n)
+        .map(|_| rng.sample::<f32, _>(StandardNormal))
+        .collect();
+    Ok(Tensor::from_vec(v, shape, device)?)
 }
 
 impl Policy {
+    /// Builds the policy; weights from `vb` (`model.*`, `obs_encoder.*`), statistics from
+    /// `normalizer` (which must hold `action` and every low-dim key).
+    pub fn new(cfg: PolicyConfig, vb: VarBuilder, normalizer: LinearNormalizer) -> Result<Self> {
+        cfg.validate()?;
+        let device = vb.device().clone();
+        let model = cfg.model.build(vb.pp("model"))?;
+        let obs_encoder = if cfg.obs.has_images() {
+            Some(ObsEncoder::new(&cfg.obs, vb.pp("obs_encoder"))?)
+        } else {
+            None
+        };
+        let act = normalizer.get("action")?;
+        if act.dim() != cfg.action_dim {
+            return Err(Error::config(format!(
+                "normalizer `action` has {} dims, the policy's action_dim is {}",
+                act.dim(),
+                cfg.action_dim
+            )));
+        }
+        for l in &cfg.obs.low_dim {
+            let a = normalizer.get(&l.name)?;
+            if a.dim() != l.dim {
+                return Err(Error::config(format!(
+                    "normalizer `{}` has {} dims, obs.low_dim says {}",
+                    l.name,
+                    a.dim(),
+                    l.dim
+                )));
+            }
+        }
+        let schedule = NoiseSchedule::new(&cfg.schedule)?;
+        Ok(Self {
+            cfg,
+            model,
+            obs_encoder,
+            normalizer,
+            schedule,
+            device,
+        })
+    }
+
+    /// A freshly initialised, trainable policy: its variables live in the returned `VarMap`
+    /// (initialised reproducibly from `seed`).
+    pub fn init_trainable(
+        cfg: PolicyConfig,
+        normalizer: LinearNormalizer,
+        seed: u64,
+        device: &Device,
+    ) -> Result<(Self, candle_nn::VarMap)> {
+        let varmap = candle_nn::VarMap::new();
+        let vb = seeded_var_builder(&varmap, seed, device);
+        let policy = Self::new(cfg, vb, normalizer)?;
+        Ok((policy, varmap))
+    }
+
+    /// A policy over plain tensors (inference only, no autograd bookkeeping), e.g. a snapshot
+    /// of a trained `VarMap` (see [`crate::checkpoint::varmap_tensors`]).
+    pub fn from_tensors(
+        cfg: PolicyConfig,
+        tensors: BTreeMap<String, Tensor>,
+        normalizer: LinearNormalizer,
+        device: &Device,
+    ) -> Result<Self> {
+        let weights = StrictWeights::new(tensors.into_iter().collect());
+        let policy = Self::new(cfg, strict_var_builder(&weights, device), normalizer)?;
+        weights
+            .finish(&["model.", "obs_encoder."])
+            .map_err(Error::config)?;
+        Ok(policy)
+    }
+
+    /// Every tensor a checkpoint of this policy holds: the weights (`weights`, e.g. from
+    /// [`crate::checkpoint::varmap_tensors`]) plus the normalizer statistics.
+    pub fn checkpoint_tensors(
+        &self,
+        weights: BTreeMap<String, Tensor>,
+    ) -> BTreeMap<String, Tensor> {
+        let mut all = weights;
+        all.extend(self.normalizer.to_tensors("normalizer."));
+        all
+    }
+
+    /// Writes a self-describing checkpoint of this policy with the given weights.
+    pub fn save(
+        &self,
+        path: &Path,
+        weights: BTreeMap<String, Tensor>,
+        extra: &BTreeMap<String, String>,
+    ) -> Result<()> {
+        Checkpoint::save(path, &self.cfg, &self.checkpoint_tensors(weights), extra)
+    }
+
+    /// Loads a checkpoint written by `mtdp train` or `mtdp import-dp`, checking every weight.
+    pub fn load(path: &Path) -> Result<Self> {
+        let ck = Checkpoint::load(path, &Device::Cpu)?;
+        Self::from_checkpoint(ck, path)
+    }
+
+    /// Builds from an already-read checkpoint (`path` only names it in errors).
+    pub fn from_checkpoint(ck: Checkpoint, path: &Path) -> Result<Self> {
+        let device = Device::Cpu;
+        let normalizer = LinearNormalizer::from_tensors("normalizer.", ck.tensors.iter())
+            .map_err(|e| Error::checkpoint(path, e.to_string()))?;
+        let weights = StrictWeights::new(ck.tensors);
+        let vb = strict_var_builder(&weights, &device);
+        let policy = Self::new(ck.config, vb, normalizer)
+            .map_err(|e| Error::checkpoint(path, e.to_string()))?;
+        weights
+            .finish(&["model.", "obs_encoder."])
+            .map_err(|m| Error::checkpoint(path, m))?;
+        Ok(policy)
+    }
+
     pub fn config(&self) -> &PolicyConfig {
         &self.cfg
     }
 
-    /// Loads a checkpoint written by `mtdp train` or `mtdp import-dp`.
-    pub fn load(_path: &std::path::Path) -> Result<Self> {
-        todo!()
+    pub fn normalizer(&self) -> &LinearNormalizer {
+        &self.normalizer
+    }
+
+    pub fn schedule(&self) -> &NoiseSchedule {
+        &self.schedule
+    }
+
+    pub fn model(&self) -> &dyn NoiseModel {
+        self.model.as_ref()
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// The condition (B, To, feature_dim) from the first To steps of each window.
+    pub fn encode_obs(
+        &self,
+        obs: &ObsBatch,
+        train: bool,
+        rng: Option<&mut StdRng>,
+    ) -> Result<Tensor> {
+        let to = self.cfg.n_obs_steps;
+        let mut batch = None;
+        let mut check = |name: &str, t: &Tensor, inner: &[usize]| -> Result<usize> {
+            let d = t.dims();
+            let ok = d.len() == 2 + inner.len() && d[1] >= to && &d[2..] == inner;
+            if !ok {
+                return Err(Error::input(format!(
+                    "observation `{name}` has shape {d:?}, expected (B, >= {to}, {})",
+                    inner
+                        .iter()
+                        .map(|x| x.to_string())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                )));
+            }
+            match batch {
+                Some(b) if b != d[0] => {
+                    return Err(Error::input(format!(
+                        "observation `{name}` has batch {} but others have {b}",
+                        d[0]
+                    )))
+                }
+                _ => batch = Some(d[0]),
+            }
+            Ok(d[0])
+        };
+        let mut lows = vec![];
+        for l in &self.cfg.obs.low_dim {
+            let t = obs.low_dim.get(&l.name).ok_or_else(|| {
+                Error::input(format!(
+                    "observation `{}` (low-dim, {} values) is missing",
+                    l.name, l.dim
+                ))
+            })?;
+            check(&l.name, t, &[l.dim])?;
+            let t = t.narrow(1, 0, to)?.to_dtype(DType::F32)?;
+            lows.push(self.normalizer.get(&l.name)?.normalize(&t)?);
+        }
+        let mut cams = vec![];
+        for c in &self.cfg.obs.cameras {
+            let t = obs.images.get(&c.name).ok_or_else(|| {
+                Error::input(format!(
+                    "observation `{}` (camera, 3x{}x{}) is missing",
+                    c.name, c.height, c.width
+                ))
+            })?;
+            check(&c.name, t, &[3, c.height, c.width])?;
+            cams.push(t.narrow(1, 0, to)?.to_dtype(DType::F32)?);
+        }
+        let b = batch.ok_or_else(|| Error::input("the observation has no entries"))?;
+        let low = if lows.is_empty() {
+            None
+        } else {
+            Some(Tensor::cat(&lows, 2)?)
+        };
+        match &self.obs_encoder {
+            None => low.ok_or_else(|| Error::input("the observation has no low-dim entries")),
+            Some(enc) => {
+                let flat: Vec<Tensor> = cams
+                    .iter()
+                    .map(|t| {
+                        let d = t.dims();
+                        Ok(t.reshape((b * to, d[2], d[3], d[4]))?)
+                    })
+                    .collect::<Result<_>>()?;
+                let low_flat = match &low {
+                    Some(l) => Some(l.reshape((b * to, ()))?),
+                    None => None,
+                };
+                let rng = rng.map(|r| r as &mut dyn rand::RngCore);
+                let f = enc.forward_t(&flat, low_flat.as_ref(), train, rng)?;
+                Ok(f.reshape((b, to, ()))?)
+            }
+        }
     }
 
     /// Predicts an action chunk for each observation window of the batch.
-    pub fn predict(&self, _obs: &ObsBatch, _opts: &PredictOptions) -> Result<ActionChunk> {
-        todo!()
+    pub fn predict(&self, obs: &ObsBatch, opts: &PredictOptions) -> Result<ActionChunk> {
+        let cond = self.encode_obs(obs, false, None)?;
+        self.sample_actions(&cond, opts)
+    }
+
+    /// The reverse diffusion from a given condition (B, To, F).
+    pub fn sample_actions(&self, cond: &Tensor, opts: &PredictOptions) -> Result<ActionChunk> {
+        let b = cond.dim(0)?;
+        let (h, da) = (self.cfg.horizon, self.cfg.action_dim);
+        let spec = opts
+            .sampler
+            .clone()
+            .unwrap_or_else(|| self.cfg.sampler.clone());
+        let mut sampler = make_sampler(&self.schedule, &spec)?;
+        let mut rng = StdRng::seed_from_u64(opts.seed);
+        let mut x = match &opts.init_noise {
+            Some(n) => {
+                if n.dims() != [b, h, da] {
+                    return Err(Error::input(format!(
+                        "init_noise has shape {:?}, expected ({b}, {h}, {da})",
+                        n.dims()
+                    )));
+                }
+                n.to_dtype(DType::F32)?
+            }
+            None => randn(&mut rng, &[b, h, da], &self.device)?,
+        };
+        let steps: Vec<usize> = sampler.timesteps().to_vec();
+        for (i, &t) in steps.iter().enumerate() {
+            let tt = Tensor::full(t as f32, b, &self.device)?;
+            let out = self.model.forward(&x, &tt, Some(cond))?;
+            let noise = if sampler.needs_noise(i) {
+                Some(randn(&mut rng, &[b, h, da], &self.device)?)
+            } else {
+                None
+            };
+            x = sampler.step(&out, i, &x, noise.as_ref())?;
+        }
+        let action_pred = self.normalizer.get("action")?.unnormalize(&x)?;
+        let start = self.cfg.n_obs_steps - 1;
+        let action = action_pred.narrow(1, start, self.cfg.n_action_steps)?;
+        Ok(ActionChunk {
+            action,
+            action_pred,
+        })
+    }
+
+    /// The denoising loss of one batch: `obs` windows (their first To steps are used) and
+    /// `action` (B, horizon, action_dim) in action units. Mean squared error over every element
+    /// (in diffusion_policy's observation-as-condition mode nothing is masked out).
+    pub fn loss(&self, obs: &ObsBatch, action: &Tensor, rng: &mut StdRng) -> Result<Tensor> {
+        self.loss_t(obs, action, rng, true)
+    }
+
+    /// [`Self::loss`] with training-time randomness (dropout, random crops) on or off.
+    pub fn loss_t(
+        &self,
+        obs: &ObsBatch,
+        action: &Tensor,
+        rng: &mut StdRng,
+        train: bool,
+    ) -> Result<Tensor> {
+        let cond = self.encode_obs(obs, train, Some(rng))?;
+        let naction = self
+            .normalizer
+            .get("action")?
+            .normalize(&action.to_dtype(DType::F32)?)?;
+        let (b, h, da) = naction.dims3()?;
+        if h != self.cfg.horizon || da != self.cfg.action_dim {
+            return Err(Error::input(format!(
+                "action batch has shape {:?}, expected (B, {}, {})",
+                naction.dims(),
+                self.cfg.horizon,
+                self.cfg.action_dim
+            )));
+        }
+        let noise = randn(rng, &[b, h, da], &self.device)?;
+        let n_t = self.schedule.config().num_train_timesteps;
+        let ts: Vec<u32> = (0..b).map(|_| rng.gen_range(0..n_t as u32)).collect();
+        let t = Tensor::from_vec(ts, b, &self.device)?;
+        let noisy = self.schedule.add_noise(&naction, &noise, &t)?;
+        let pred = self.model.forward_t(&noisy, &t, Some(&cond), train)?;
+        let target = match self.cfg.schedule.prediction_type {
+            PredictionType::Epsilon => noise,
+            PredictionType::Sample => naction,
+        };
+        Ok((pred - target)?.sqr()?.mean_all()?)
     }
 }

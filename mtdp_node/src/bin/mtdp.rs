@@ -1,1 +1,432 @@
-fn main() {}
+//! `mtdp`: the command-line tool of the MTDP project.
+//!
+//! `info`, `init`, `import-dp`, `predict`, `bench`, `train`: see `mtdp --help`.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use candle_core::{Device, Tensor};
+use clap::{Parser, Subcommand};
+
+use mtdp::checkpoint::{varmap_tensors, Checkpoint};
+use mtdp::diffusion::{SamplerKind, SamplerSpec, TimestepSpacing};
+use mtdp::normalizer::{Affine, LinearNormalizer};
+use mtdp::policy::{ObsBatch, Policy, PredictOptions};
+
+#[derive(Parser)]
+#[command(
+    name = "mtdp",
+    version,
+    about = "MTDP / MUDP / Diffusion Policy: inspect, convert, run, benchmark and train policies"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Print a checkpoint's configuration and parameter count.
+    Info {
+        checkpoint: PathBuf,
+        /// Print the whole config as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Write a randomly initialised checkpoint (identity normalizer) of a model at a preset size.
+    Init {
+        /// `family[:variant]`: dp_transformer, dp_unet, mtdp[:m_self_attention|m_cross_attention|dit_self_attention|dit_cross_attention], dp_dit, mudp.
+        #[arg(long)]
+        model: String,
+        /// paper-image, pusht-lowdim or tiny.
+        #[arg(long, default_value = "tiny")]
+        preset: String,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(short, long)]
+        output: PathBuf,
+    },
+    /// Convert a diffusion_policy workspace checkpoint (.ckpt) without executing pickled code.
+    ImportDp {
+        input: PathBuf,
+        #[arg(short, long)]
+        output: PathBuf,
+    },
+    /// Predict action chunks for observations stored in a safetensors file.
+    Predict {
+        checkpoint: PathBuf,
+        /// `obs` (B, To, obs_dim) (low-dim part), one (B, To, 3, H, W) tensor per camera, optional `init_noise`.
+        #[arg(long)]
+        input: PathBuf,
+        /// Receives `action` (B, Ta, action_dim) and `action_pred` (B, horizon, action_dim).
+        #[arg(long)]
+        output: PathBuf,
+        #[command(flatten)]
+        sampler: SamplerArgs,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Time forward passes and whole chunks at batch 1 (see benches/ for the PyTorch side).
+    Bench(BenchArgs),
+    /// Train a policy from a YAML config (config/train/*.yaml).
+    Train {
+        #[arg(long)]
+        config: PathBuf,
+        /// Overrides the config's dataset path.
+        #[arg(long)]
+        dataset: Option<PathBuf>,
+        /// Stop after this many optimizer steps (the LR schedule still spans num_epochs).
+        #[arg(long)]
+        max_steps: Option<u64>,
+        /// Run folder (default runs/<name>).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Continue the run in --out exactly where it stopped.
+        #[arg(long)]
+        resume: bool,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
+}
+
+#[derive(clap::Args)]
+struct BenchArgs {
+    /// `family[:variant]` at a preset size (alternative: --checkpoint).
+    #[arg(long, conflicts_with = "checkpoint")]
+    model: Option<String>,
+    #[arg(long, default_value = "paper-image")]
+    preset: String,
+    /// Benchmark a checkpoint instead of a random model.
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    #[command(flatten)]
+    sampler: SamplerArgs,
+    /// Timed runs (after warm-up).
+    #[arg(long, default_value_t = 20)]
+    runs: usize,
+    #[arg(long, default_value_t = 3)]
+    warmup: usize,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(clap::Args, Clone)]
+struct SamplerArgs {
+    /// ddpm, ddim or dpmpp (default: the checkpoint's).
+    #[arg(long)]
+    sampler: Option<String>,
+    /// Number of inference steps.
+    #[arg(long)]
+    steps: Option<usize>,
+    /// leading, trailing or linspace.
+    #[arg(long)]
+    spacing: Option<String>,
+    /// DDIM eta (0 = deterministic).
+    #[arg(long)]
+    eta: Option<f64>,
+}
+
+impl SamplerArgs {
+    fn resolve(&self, default: &SamplerSpec) -> Result<SamplerSpec> {
+        let mut s = default.clone();
+        if let Some(k) = &self.sampler {
+            s.kind = k.parse::<SamplerKind>()?;
+            if self.steps.is_none() {
+                s.num_inference_steps = match s.kind {
+                    SamplerKind::Ddpm => 100,
+                    SamplerKind::Ddim => 16,
+                    SamplerKind::Dpmpp => 10,
+                };
+            }
+        }
+        if let Some(n) = self.steps {
+            s.num_inference_steps = n;
+        }
+        if let Some(sp) = &self.spacing {
+            s.timestep_spacing = sp.parse::<TimestepSpacing>()?;
+        }
+        if let Some(e) = self.eta {
+            s.eta = e;
+        }
+        Ok(s)
+    }
+}
+
+fn main() {
+    let cli = Cli::parse();
+    if let Err(e) = run(cli) {
+        eprintln!("error: {}", one_line(&e));
+        std::process::exit(1);
+    }
+}
+
+/// The error and its causes on one line, leaving out causes the message already quotes.
+fn one_line(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let m = cause.to_string();
+        if !out.contains(&m) {
+            if !out.is_empty() {
+                out.push_str(": ");
+            }
+            out.push_str(&m);
+        }
+    }
+    out
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.cmd {
+        Cmd::Info { checkpoint, json } => info(&checkpoint, json),
+        Cmd::Init {
+            model,
+            preset,
+            seed,
+            output,
+        } => init(&model, &preset, seed, &output),
+        Cmd::ImportDp { input, output } => {
+            mtdp::import_dp::convert(&input, &output)?;
+            println!("wrote {}", output.display());
+            Ok(())
+        }
+        Cmd::Predict {
+            checkpoint,
+            input,
+            output,
+            sampler,
+            seed,
+        } => predict(&checkpoint, &input, &output, &sampler, seed),
+        Cmd::Bench(args) => bench(&args),
+        Cmd::Train {
+            config,
+            dataset,
+            max_steps,
+            out,
+            resume,
+            quiet,
+        } => {
+            let cfg = mtdp::train::TrainConfig::load(&config)?;
+            let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+            let s2 = stop.clone();
+            ctrlc::set_handler(move || {
+                if s2.swap(true, std::sync::atomic::Ordering::SeqCst) {
+                    std::process::exit(130);
+                }
+                eprintln!("\nstopping: saving a checkpoint (Ctrl-C again to quit at once)");
+            })
+            .context("installing the Ctrl-C handler")?;
+            let opts = mtdp::train::TrainOptions {
+                dataset,
+                max_steps,
+                out_dir: out,
+                resume,
+                stop: Some(stop),
+                progress: !quiet,
+            };
+            let r = mtdp::train::train(&cfg, &opts)?;
+            println!(
+                "{} steps ({} epochs) in {}: loss {:.4} -> {:.4}, best val {}, {:.1} samples/s{}",
+                r.steps,
+                r.epochs,
+                r.out_dir.display(),
+                r.first_loss,
+                r.last_loss,
+                r.best_val_loss
+                    .map(|v| format!("{v:.4}"))
+                    .unwrap_or_else(|| "n/a".into()),
+                r.samples_per_s,
+                if r.stopped_early {
+                    " (stopped early; continue with --resume)"
+                } else {
+                    ""
+                }
+            );
+            Ok(())
+        }
+    }
+}
+
+fn info(path: &std::path::Path, json: bool) -> Result<()> {
+    let ck = Checkpoint::load(path, &Device::Cpu)?;
+    let cfg = ck.config.clone();
+    let n_params: usize = ck
+        .tensors
+        .iter()
+        .filter(|(k, _)| k.starts_with("model.") || k.starts_with("obs_encoder."))
+        .map(|(_, t)| t.elem_count())
+        .sum();
+    // building the policy checks every weight's name and shape
+    let _ = Policy::from_checkpoint(ck, path)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&cfg)?);
+        return Ok(());
+    }
+    println!("checkpoint: {}", path.display());
+    println!(
+        "model: {}{}",
+        cfg.model.family(),
+        cfg.model
+            .variant()
+            .map(|v| format!(" ({v})"))
+            .unwrap_or_default()
+    );
+    println!("parameters: {n_params} ({:.2} M)", n_params as f64 / 1e6);
+    println!(
+        "horizon {}, n_obs_steps {}, n_action_steps {}, action_dim {}",
+        cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps, cfg.action_dim
+    );
+    for c in &cfg.obs.cameras {
+        println!(
+            "camera {}: {}x{} crop {:?}",
+            c.name, c.height, c.width, c.crop
+        );
+    }
+    for l in &cfg.obs.low_dim {
+        println!("low-dim {}: {}", l.name, l.dim);
+    }
+    let s = &cfg.sampler;
+    println!(
+        "sampler: {:?} {} steps ({:?} spacing)",
+        s.kind, s.num_inference_steps, s.timestep_spacing
+    );
+    if !cfg.task.is_empty() {
+        println!("task: {}", cfg.task);
+    }
+    Ok(())
+}
+
+fn init(model: &str, preset: &str, seed: u64, output: &std::path::Path) -> Result<()> {
+    let cfg = mtdp::presets::policy_config(preset, model)?;
+    let dev = Device::Cpu;
+    let mut norm = LinearNormalizer::default();
+    norm.insert("action", Affine::identity(cfg.action_dim, &dev)?);
+    for l in &cfg.obs.low_dim {
+        norm.insert(l.name.clone(), Affine::identity(l.dim, &dev)?);
+    }
+    let (policy, varmap) = Policy::init_trainable(cfg, norm, seed, &dev)?;
+    let mut extra = BTreeMap::new();
+    extra.insert(
+        "note".to_string(),
+        format!("random init (seed {seed}), preset {preset}"),
+    );
+    policy.save(output, varmap_tensors(&varmap)?, &extra)?;
+    println!("wrote {}", output.display());
+    Ok(())
+}
+
+fn predict(
+    ckpt: &std::path::Path,
+    input: &std::path::Path,
+    output: &std::path::Path,
+    sampler: &SamplerArgs,
+    seed: u64,
+) -> Result<()> {
+    let policy = Policy::load(ckpt)?;
+    let cfg = policy.config().clone();
+    let ts = candle_core::safetensors::load(input, &Device::Cpu)
+        .with_context(|| format!("reading {}", input.display()))?;
+    let mut obs = ObsBatch::default();
+    for c in &cfg.obs.cameras {
+        let t = ts.get(&c.name).with_context(|| {
+            format!(
+                "{}: no tensor `{}` (camera of this policy)",
+                input.display(),
+                c.name
+            )
+        })?;
+        obs.images.insert(c.name.clone(), t.clone());
+    }
+    if !cfg.obs.low_dim.is_empty() {
+        let o = ts.get("obs").with_context(|| {
+            format!(
+                "{}: no tensor `obs` (the low-dim observation)",
+                input.display()
+            )
+        })?;
+        if o.rank() != 3 || o.dim(2)? != cfg.obs.low_dim_total() {
+            bail!(
+                "{}: `obs` has shape {:?}, expected (B, To, {})",
+                input.display(),
+                o.dims(),
+                cfg.obs.low_dim_total()
+            );
+        }
+        let mut off = 0;
+        for l in &cfg.obs.low_dim {
+            obs.low_dim.insert(l.name.clone(), o.narrow(2, off, l.dim)?);
+            off += l.dim;
+        }
+    }
+    let opts = PredictOptions {
+        sampler: Some(sampler.resolve(&cfg.sampler)?),
+        seed,
+        init_noise: ts.get("init_noise").cloned(),
+    };
+    let chunk = policy.predict(&obs, &opts)?;
+    let out: Vec<(&str, Tensor)> =
+        vec![("action", chunk.action), ("action_pred", chunk.action_pred)];
+    safetensors::tensor::serialize_to_file(out.iter().map(|(k, t)| (*k, t)), None, output)
+        .with_context(|| format!("writing {}", output.display()))?;
+    println!("wrote {}", output.display());
+    Ok(())
+}
+
+fn bench(a: &BenchArgs) -> Result<()> {
+    let dev = Device::Cpu;
+    let (policy, name, params) = match (&a.checkpoint, &a.model) {
+        (Some(path), _) => {
+            let ck = Checkpoint::load(path, &dev)?;
+            let params = ck
+                .tensors
+                .iter()
+                .filter(|(k, _)| !k.starts_with("normalizer."))
+                .map(|(_, t)| t.elem_count())
+                .sum();
+            let p = Policy::from_checkpoint(ck, path)?;
+            let name = p.config().model.family().to_string()
+                + &p.config()
+                    .model
+                    .variant()
+                    .map(|v| format!(":{v}"))
+                    .unwrap_or_default();
+            (p, name, params)
+        }
+        (None, Some(model)) => {
+            let cfg = mtdp::presets::policy_config(&a.preset, model)?;
+            let mut norm = LinearNormalizer::default();
+            norm.insert("action", Affine::identity(cfg.action_dim, &dev)?);
+            for l in &cfg.obs.low_dim {
+                norm.insert(l.name.clone(), Affine::identity(l.dim, &dev)?);
+            }
+            let (p, vm) = Policy::init_trainable(cfg.clone(), norm.clone(), 0, &dev)?;
+            let weights = varmap_tensors(&vm)?;
+            drop(p);
+            drop(vm);
+            let params = weights.values().map(|t| t.elem_count()).sum();
+            (
+                Policy::from_tensors(cfg, weights, norm, &dev)?,
+                model.clone(),
+                params,
+            )
+        }
+        (None, None) => {
+            bail!("give --model <family[:variant]> (with --preset) or --checkpoint <file>")
+        }
+    };
+    let spec = a.sampler.resolve(&policy.config().sampler)?;
+    let mut r = mtdp::bench::run(&policy, &name, &spec, a.runs, a.warmup)?;
+    r.params = params;
+    if a.json {
+        println!("{}", serde_json::to_string(&r)?);
+    } else {
+        println!(
+            "{name} ({:.2} M params), {} x{}: forward {:.2} ms (p90 {:.2}), chunk {:.1} ms (p90 {:.1}); {:.1} GFLOP/s = {:.0}% of the {:.0} GFLOP/s matmul peak; peak RSS {:.0} MiB",
+            params as f64 / 1e6, r.sampler, r.steps, r.forward_ms_median, r.forward_ms_p90, r.chunk_ms_median, r.chunk_ms_p90,
+            r.gflops, 100.0 * r.peak_fraction, r.peak_gflops, r.peak_rss_mb
+        );
+    }
+    Ok(())
+}

@@ -83,6 +83,19 @@ impl CondEncoder {
     }
 }
 
+/// Sizes of the condition path.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct CondPathConfig {
+    pub n_emb: usize,
+    pub n_head: usize,
+    pub cond_dim: usize,
+    /// Number of condition tokens (1 + To when observations condition the model).
+    pub t_cond: usize,
+    pub n_cond_layers: usize,
+    pub p_drop_emb: f64,
+    pub p_drop_attn: f64,
+}
+
 /// The condition path shared by DP-Transformer and MTDP: `[time token, obs tokens]` + learned
 /// positions, through the condition encoder. Names: `cond_obs_emb`, `cond_pos_emb`, `encoder`.
 #[derive(Clone, Debug)]
@@ -95,17 +108,16 @@ pub(crate) struct CondPath {
 }
 
 impl CondPath {
-    /// `t_cond`: number of condition tokens (1 + To when observations condition the model).
-    pub(crate) fn new(
-        n_emb: usize,
-        n_head: usize,
-        cond_dim: usize,
-        t_cond: usize,
-        n_cond_layers: usize,
-        p_drop_emb: f64,
-        p_drop_attn: f64,
-        vb: &VarBuilder,
-    ) -> Result<Self> {
+    pub(crate) fn new(c: &CondPathConfig, vb: &VarBuilder) -> Result<Self> {
+        let CondPathConfig {
+            n_emb,
+            n_head,
+            cond_dim,
+            t_cond,
+            n_cond_layers,
+            p_drop_emb,
+            p_drop_attn,
+        } = *c;
         Ok(Self {
             time_emb: SinusoidalPosEmb::new(n_emb, vb.device())?,
             cond_obs_emb: if cond_dim > 0 {
@@ -201,13 +213,15 @@ impl TransformerForDiffusion {
             }
         } else {
             let cond = CondPath::new(
-                cfg.n_emb,
-                cfg.n_head,
-                cfg.cond_dim,
-                t_cond,
-                cfg.n_cond_layers,
-                cfg.p_drop_emb,
-                cfg.p_drop_attn,
+                &CondPathConfig {
+                    n_emb: cfg.n_emb,
+                    n_head: cfg.n_head,
+                    cond_dim: cfg.cond_dim,
+                    t_cond,
+                    n_cond_layers: cfg.n_cond_layers,
+                    p_drop_emb: cfg.p_drop_emb,
+                    p_drop_attn: cfg.p_drop_attn,
+                },
                 &vb,
             )?;
             let decoder = (0..cfg.n_layer)

@@ -153,19 +153,54 @@ pub(crate) fn downsample(dim: usize, vb: VarBuilder) -> Result<Conv1d> {
 }
 
 /// `ConvTranspose1d(dim, dim, 4, stride 2, pad 1)` (`conv`).
-pub(crate) fn upsample(dim: usize, vb: VarBuilder) -> Result<ConvTranspose1d> {
-    let cfg = ConvTranspose1dConfig {
-        padding: 1,
-        stride: 2,
-        ..Default::default()
-    };
-    Ok(candle_nn::conv_transpose1d(
-        dim,
-        dim,
-        4,
-        cfg,
-        vb.pp("conv"),
-    )?)
+///
+/// candle has no backward pass for transposed convolutions, so while training the same map is
+/// computed as zero insertion + padding + an ordinary convolution with the flipped, transposed
+/// kernel (equal to the native op; a unit test checks it).
+#[derive(Clone, Debug)]
+pub(crate) struct Upsample {
+    native: ConvTranspose1d,
+}
+
+impl Upsample {
+    const K: usize = 4;
+    const STRIDE: usize = 2;
+    const PAD: usize = 1;
+
+    pub(crate) fn new(dim: usize, vb: VarBuilder) -> Result<Self> {
+        let cfg = ConvTranspose1dConfig {
+            padding: Self::PAD,
+            stride: Self::STRIDE,
+            ..Default::default()
+        };
+        Ok(Self {
+            native: candle_nn::conv_transpose1d(dim, dim, Self::K, cfg, vb.pp("conv"))?,
+        })
+    }
+
+    pub(crate) fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        if !train {
+            return Ok(self.native.forward(x)?);
+        }
+        let (b, c, l) = x.dims3()?;
+        let s = Self::STRIDE;
+        // zero insertion: (B, C, L) -> (B, C, (L-1)*s + 1)
+        let z = Tensor::zeros((b, c, l, s - 1), x.dtype(), x.device())?;
+        let up = Tensor::cat(&[&x.unsqueeze(3)?, &z], 3)?
+            .reshape((b, c, l * s))?
+            .narrow(2, 0, (l - 1) * s + 1)?;
+        let pad = Self::K - 1 - Self::PAD;
+        let up = up.pad_with_zeros(2, pad, pad)?;
+        // kernel (C_in, C_out, K) -> (C_out, C_in, K) flipped along K
+        let w = self.native.weight();
+        let flip = Tensor::new((0..Self::K as u32).rev().collect::<Vec<_>>(), x.device())?;
+        let w = w.transpose(0, 1)?.contiguous()?.index_select(&flip, 2)?;
+        let y = up.conv1d(&w, 0, 1, 1, 1)?;
+        Ok(match self.native.bias() {
+            Some(bias) => y.broadcast_add(&bias.reshape((1, (), 1))?)?,
+            None => y,
+        })
+    }
 }
 
 /// The step encoder: `SinusoidalPosEmb(d) -> Linear(d, 4d) -> Mish -> Linear(4d, d)`
@@ -228,7 +263,7 @@ pub(crate) struct DownStage {
 pub(crate) struct UpStage {
     res: CondResBlock,
     second: Box<dyn StageBlock>,
-    up: Option<ConvTranspose1d>,
+    up: Option<Upsample>,
 }
 
 /// Builds the block that sits second in a stage, given (channels, cond_dim, its VarBuilder).
@@ -332,7 +367,7 @@ impl ConditionalUnet1D {
                 up: if is_last {
                     None
                 } else {
-                    Some(upsample(d_in, svb.pp("2"))?)
+                    Some(Upsample::new(d_in, svb.pp("2"))?)
                 },
             });
         }
@@ -418,7 +453,7 @@ impl ConditionalUnet1D {
             // is off by one); we keep that behaviour so that its checkpoints give its outputs.
             x = stage.second.forward(&x, &global, &t, cond, train)?;
             if let Some(u) = &stage.up {
-                x = u.forward(&x)?;
+                x = u.forward_t(&x, train)?;
             }
         }
         let x = self.final_conv.forward(&self.final_block.forward(&x)?)?;
@@ -435,5 +470,32 @@ impl super::NoiseModel for ConditionalUnet1D {
         train: bool,
     ) -> Result<Tensor> {
         self.forward_local(sample, timestep, cond, None, train)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn training_upsample_equals_the_native_transposed_convolution() {
+        let vm = candle_nn::VarMap::new();
+        let vb = crate::checkpoint::seeded_var_builder(&vm, 4, &Device::Cpu);
+        let up = Upsample::new(6, vb).unwrap();
+        let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(0);
+        let x = crate::policy::randn(&mut rng, &[2, 6, 5], &Device::Cpu).unwrap();
+        let a = up.forward_t(&x, false).unwrap();
+        let b = up.forward_t(&x, true).unwrap();
+        assert_eq!(a.dims(), &[2, 6, 10]);
+        let d = (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(d < 1e-5, "max abs difference {d}");
     }
 }

@@ -4,7 +4,7 @@ use candle_core::Tensor;
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-use super::dp_transformer::CondPath;
+use super::dp_transformer::{CondPath, CondPathConfig};
 use crate::nn::modulation::{modulate, AdaLnZero, ModulatedBlock};
 use crate::nn::transformer::{causal_mask, memory_mask};
 use crate::nn::{dropout, LayerNorm, Linear, DP_INIT};
@@ -138,13 +138,15 @@ impl Mtdp {
         let t_cond = 1 + if cfg.cond_dim > 0 { cfg.n_obs_steps } else { 0 };
         let dev = vb.device().clone();
         let cond = CondPath::new(
-            n,
-            cfg.n_head,
-            cfg.cond_dim,
-            t_cond,
-            cfg.n_cond_layers,
-            cfg.p_drop_emb,
-            cfg.p_drop_attn,
+            &CondPathConfig {
+                n_emb: n,
+                n_head: cfg.n_head,
+                cond_dim: cfg.cond_dim,
+                t_cond,
+                n_cond_layers: cfg.n_cond_layers,
+                p_drop_emb: cfg.p_drop_emb,
+                p_drop_attn: cfg.p_drop_attn,
+            },
             &vb,
         )?;
         let blocks = (0..cfg.n_layer)

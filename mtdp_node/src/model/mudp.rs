@@ -128,11 +128,7 @@ impl Mudp {
     pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
         let u = &cfg.unet;
         let step_dim = u.diffusion_step_embed_dim;
-        let obs_dim = if u.n_obs_steps > 0 {
-            u.global_cond_dim / u.n_obs_steps
-        } else {
-            0
-        };
+        let obs_dim = u.global_cond_dim.checked_div(u.n_obs_steps).unwrap_or(0);
         let (n_head, ratio) = (cfg.n_head, cfg.mlp_ratio);
         let second =
             move |c: usize, cond_dim: usize, vb: VarBuilder| -> Result<Box<dyn StageBlock>> {

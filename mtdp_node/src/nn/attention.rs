@@ -71,7 +71,7 @@ impl MultiheadAttention {
     }
 
     fn project(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
-        Ok(x.broadcast_matmul(&w.t()?)?.broadcast_add(b)?)
+        super::matmul_t(x, w, Some(b))
     }
 
     /// (B, L, E) -> (B, H, L, D)

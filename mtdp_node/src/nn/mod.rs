@@ -53,15 +53,32 @@ impl Linear {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = match x.rank() {
-            2 => x.matmul(&self.weight.t()?)?,
-            _ => x.broadcast_matmul(&self.weight.t()?)?,
-        };
-        Ok(match &self.bias {
-            Some(b) => y.broadcast_add(b)?,
-            None => y,
-        })
+        matmul_t(x, &self.weight, self.bias.as_ref())
     }
+}
+
+/// `x @ w^T + b` for `x` of any rank >= 2: leading dimensions are folded into one matrix so
+/// that a single GEMM runs (candle's broadcast batched matmul is far slower at batch > 1).
+pub fn matmul_t(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+    let dims = x.dims().to_vec();
+    let k = *dims
+        .last()
+        .ok_or_else(|| crate::Error::input("matmul of a scalar"))?;
+    let rows: usize = dims[..dims.len() - 1].iter().product();
+    let x2 = if x.is_contiguous() {
+        x.reshape((rows, k))?
+    } else {
+        x.contiguous()?.reshape((rows, k))?
+    };
+    let mut y = x2.matmul(&w.t()?)?;
+    if let Some(b) = b {
+        y = y.broadcast_add(b)?;
+    }
+    let mut out = dims;
+    if let Some(last) = out.last_mut() {
+        *last = w.dim(0)?;
+    }
+    Ok(y.reshape(out)?)
 }
 
 /// A `nn.LayerNorm` over the last dimension.
@@ -125,13 +142,40 @@ pub fn softmax_last(x: &Tensor, train: bool) -> Result<Tensor> {
     })
 }
 
-/// Dropout, active only while training.
+thread_local! {
+    static DROPOUT_RNG: std::cell::RefCell<rand::rngs::StdRng> =
+        std::cell::RefCell::new(<rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(0));
+}
+
+/// Seeds the dropout masks drawn on this thread (the trainer seeds it every step, so that
+/// training, and resuming it, is reproducible).
+pub fn seed_dropout(seed: u64) {
+    DROPOUT_RNG
+        .with(|r| *r.borrow_mut() = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(seed));
+}
+
+/// Dropout, active only while training; masks come from the seeded thread-local RNG.
 pub fn dropout(x: &Tensor, p: f64, train: bool) -> Result<Tensor> {
-    if train && p > 0.0 {
-        Ok(candle_nn::ops::dropout(x, p as f32)?)
-    } else {
-        Ok(x.clone())
+    if !(train && p > 0.0) {
+        return Ok(x.clone());
     }
+    use rand::Rng;
+    let keep = 1.0 - p;
+    let n = x.elem_count();
+    let mask: Vec<f32> = DROPOUT_RNG.with(|r| {
+        let mut r = r.borrow_mut();
+        (0..n)
+            .map(|_| {
+                if r.gen::<f64>() < keep {
+                    (1.0 / keep) as f32
+                } else {
+                    0.0
+                }
+            })
+            .collect()
+    });
+    let mask = Tensor::from_vec(mask, x.shape(), x.device())?.to_dtype(x.dtype())?;
+    Ok((x * mask)?)
 }
 
 /// Mish activation, x * tanh(softplus(x)).

@@ -1,0 +1,51 @@
+# MTDP: build, set up, demo and test.
+#   make setup   Python venv (.venv, pinned) + release build of the Rust binaries
+#   make demo    PushT episodes driven by the Rust node over ROS 2 topics (shipped policy)
+#   make test    every test of the project (what CI runs)
+SHELL := /bin/bash
+VENV := .venv
+PY := $(CURDIR)/$(VENV)/bin/python
+export MTDP_PYTHON := $(PY)
+export MUJOCO_GL ?= egl
+
+# demo options (parameter files in config/)
+TASK ?= pusht
+MODEL ?= mtdp
+EPISODES ?= 3
+DEMO_OUT ?= out/demo
+
+.PHONY: setup venv release demo test test-rust test-python lint bench clean
+
+setup: venv release
+
+venv: $(VENV)/.stamp
+
+$(VENV)/.stamp: sim_bridge_py/requirements.lock sim_bridge_py/pyproject.toml sim_bridge_py/setup_venv.sh
+	bash sim_bridge_py/setup_venv.sh
+	touch $@
+
+release:
+	cargo build --release --locked --bins
+
+demo: setup
+	bash scripts/demo.sh --task $(TASK) --model $(MODEL) --episodes $(EPISODES) --out $(DEMO_OUT)
+
+lint:
+	cargo fmt --all -- --check
+	cargo clippy --locked --workspace --all-targets -- -D warnings
+	$(PY) -m ruff check sim_bridge_py tests
+
+test-rust: venv
+	cargo test --locked --workspace
+
+test-python: setup
+	$(PY) -m pytest -q sim_bridge_py/tests tests
+
+test: lint test-rust test-python
+
+bench: release
+	bash benches/bench_inference.sh
+
+clean:
+	cargo clean
+	rm -rf $(VENV) out

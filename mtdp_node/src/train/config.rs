@@ -1,0 +1,113 @@
+//! The training config: one YAML file selects the dataset, the observation spec, the model
+//! (any family and variant), the validation sampler, horizons, optimizer, LR schedule, EMA,
+//! duration, checkpoint / validation intervals and the seed.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use super::ema::EmaConfig;
+use super::lr::LrSchedule;
+use super::optim::AdamWConfig;
+use crate::config::PolicyConfig;
+use crate::dataset::DatasetConfig;
+use crate::normalizer::NormMode;
+use crate::{Error, Result};
+
+fn d_true() -> bool {
+    true
+}
+fn d_warmup() -> u64 {
+    500
+}
+fn d_ckpt() -> u64 {
+    50
+}
+fn d_val() -> u64 {
+    10
+}
+fn d_log() -> u64 {
+    10
+}
+fn d_val_batches() -> usize {
+    8
+}
+
+#[derive(Serialize, Deserialize, Clone, Debug)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Run name (the default output folder is `runs/<name>`).
+    pub name: String,
+    #[serde(default)]
+    pub seed: u64,
+    pub dataset: DatasetConfig,
+    pub policy: PolicyConfig,
+    /// How low-dim observations and actions are normalized.
+    #[serde(default)]
+    pub normalizer: NormMode,
+    #[serde(default)]
+    pub optimizer: AdamWConfig,
+    #[serde(default)]
+    pub lr_schedule: LrSchedule,
+    #[serde(default = "d_warmup")]
+    pub lr_warmup_steps: u64,
+    #[serde(default)]
+    pub ema: EmaConfig,
+    /// Ship (and validate) the EMA weights.
+    #[serde(default = "d_true")]
+    pub use_ema: bool,
+    pub batch_size: usize,
+    /// Length of the run; the LR schedule spans exactly these epochs.
+    pub num_epochs: u64,
+    /// Stop early after this many optimizer steps (the LR schedule is unchanged).
+    #[serde(default)]
+    pub max_steps: Option<u64>,
+    #[serde(default = "d_ckpt")]
+    pub checkpoint_every_epochs: u64,
+    #[serde(default = "d_val")]
+    pub val_every_epochs: u64,
+    /// Validation batches per validation (0 = all).
+    #[serde(default = "d_val_batches")]
+    pub val_batches: usize,
+    #[serde(default = "d_log")]
+    pub log_every_steps: u64,
+    #[serde(default)]
+    pub out_dir: Option<PathBuf>,
+}
+
+impl TrainConfig {
+    /// Reads a YAML config; relative dataset paths are taken from the current directory.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::Io {
+            path: path.into(),
+            source: e,
+        })?;
+        let cfg: TrainConfig = serde_yaml::from_str(&text)
+            .map_err(|e| Error::config(format!("{}: {e}", path.display())))?;
+        cfg.validate()
+            .map_err(|e| Error::config(format!("{}: {e}", path.display())))?;
+        Ok(cfg)
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        self.policy.validate()?;
+        if self.batch_size == 0 {
+            return Err(Error::config("batch_size must be positive"));
+        }
+        if self.num_epochs == 0 {
+            return Err(Error::config("num_epochs must be positive"));
+        }
+        if self.checkpoint_every_epochs == 0 || self.val_every_epochs == 0 {
+            return Err(Error::config(
+                "checkpoint_every_epochs and val_every_epochs must be positive",
+            ));
+        }
+        Ok(())
+    }
+
+    pub fn out_dir(&self) -> PathBuf {
+        self.out_dir
+            .clone()
+            .unwrap_or_else(|| PathBuf::from("runs").join(&self.name))
+    }
+}

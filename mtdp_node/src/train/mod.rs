@@ -1,0 +1,18 @@
+//! Training: diffusion_policy's recipe on the datasets users have, one YAML per run.
+//!
+//! - [`config`]: the training config (dataset, policy, optimizer, schedule, EMA, intervals).
+//! - [`optim`]: AdamW with diffusion_policy's decay groups, gradient clipping.
+//! - [`lr`]: warm-up + cosine learning-rate schedule.
+//! - [`ema`]: the EMA of the weights (the weights that are evaluated and shipped).
+//! - [`trainer`]: the loop: batches, loss, checkpoints, validation, logs, resume, Ctrl-C.
+//! - [`plot`]: the loss-curve PNG.
+
+pub mod config;
+pub mod ema;
+pub mod lr;
+pub mod optim;
+pub mod plot;
+pub mod trainer;
+
+pub use config::TrainConfig;
+pub use trainer::{train, TrainOptions, TrainSummary};

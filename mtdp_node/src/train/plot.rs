@@ -1,0 +1,81 @@
+//! The loss curve as a PNG (log-scale loss against step), drawn without fonts so that it
+//! needs no system libraries: training loss in blue, validation loss in red.
+
+use std::path::Path;
+
+use plotters::prelude::*;
+
+use crate::{Error, Result};
+
+/// Draws `train` and `val` (step, loss) series into `path`.
+pub fn loss_curve(path: &Path, train: &[(u64, f64)], val: &[(u64, f64)]) -> Result<()> {
+    let pts: Vec<&(u64, f64)> = train
+        .iter()
+        .chain(val)
+        .filter(|(_, l)| l.is_finite() && *l > 0.0)
+        .collect();
+    if pts.is_empty() {
+        return Ok(());
+    }
+    let max_step = pts.iter().map(|p| p.0).max().unwrap_or(1).max(1) as f64;
+    let (lo, hi) = pts
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| {
+            (a.min(p.1.ln()), b.max(p.1.ln()))
+        });
+    let span = (hi - lo).max(1e-6);
+    let (w, h) = (800i32, 480i32);
+    let (ml, mr, mt, mb) = (40i32, 20i32, 20i32, 40i32);
+    let map = |s: u64, l: f64| -> (i32, i32) {
+        let x = ml + ((s as f64 / max_step) * (w - ml - mr) as f64) as i32;
+        let y = mt + (((hi - l.ln()) / span) * (h - mt - mb) as f64) as i32;
+        (x, y)
+    };
+    let err = |e: String| Error::Io {
+        path: path.into(),
+        source: std::io::Error::other(e),
+    };
+    let root = BitMapBackend::new(path, (w as u32, h as u32)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+    let axis = ShapeStyle::from(&BLACK).stroke_width(1);
+    root.draw(&PathElement::new(
+        vec![(ml, mt), (ml, h - mb), (w - mr, h - mb)],
+        axis,
+    ))
+    .map_err(|e| err(e.to_string()))?;
+    // decade ticks on the loss axis
+    let mut d = lo.exp().log10().floor();
+    while d <= hi.exp().log10().ceil() {
+        let l = 10f64.powf(d);
+        if l.ln() >= lo && l.ln() <= hi {
+            let (_, y) = map(0, l);
+            root.draw(&PathElement::new(
+                vec![(ml - 6, y), (w - mr, y)],
+                ShapeStyle::from(&RGBColor(220, 220, 220)),
+            ))
+            .map_err(|e| err(e.to_string()))?;
+        }
+        d += 1.0;
+    }
+    let line = |series: &[(u64, f64)]| -> Vec<(i32, i32)> {
+        series
+            .iter()
+            .filter(|(_, l)| l.is_finite() && *l > 0.0)
+            .map(|&(s, l)| map(s, l))
+            .collect()
+    };
+    root.draw(&PathElement::new(
+        line(train),
+        ShapeStyle::from(&BLUE).stroke_width(1),
+    ))
+    .map_err(|e| err(e.to_string()))?;
+    if !val.is_empty() {
+        root.draw(&PathElement::new(
+            line(val),
+            ShapeStyle::from(&RED).stroke_width(2),
+        ))
+        .map_err(|e| err(e.to_string()))?;
+    }
+    root.present().map_err(|e| err(e.to_string()))?;
+    Ok(())
+}

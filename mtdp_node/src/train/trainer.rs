@@ -1,0 +1,554 @@
+//! The training loop.
+//!
+//! Reproducible and resumable: step k always uses the RNG seeded from (seed, k) and the batch
+//! order of epoch e is a function of (seed, e), so `--resume` after a stop continues exactly as
+//! if the run had not stopped (the LR schedule spans `num_epochs`; `max_steps` only stops early).
+//!
+//! The run folder holds `train_log.csv` (`step,epoch,loss,lr,grad_norm,ema_decay,val_loss,
+//! samples_per_s,elapsed_s`), `loss.png`, `latest.safetensors` (the shipped weights: EMA unless
+//! `use_ema: false`), `best.safetensors` (lowest validation loss), `epoch_NNNN.safetensors`
+//! every `checkpoint_every_epochs`, `latest.state.safetensors` (raw weights, EMA, optimizer
+//! moments: what `--resume` reads) and `config.yaml` (the config used).
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor, Var};
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::rngs::StdRng;
+use rand::SeedableRng;
+
+use super::ema::Ema;
+use super::lr::lr_at;
+use super::optim::AdamW;
+use super::plot::loss_curve;
+use super::TrainConfig;
+use crate::dataset::sequence::{Batch, EpochPlan, SequenceConfig, SequenceDataset};
+use crate::normalizer::{Affine, LinearNormalizer};
+use crate::policy::{ObsBatch, Policy};
+use crate::{Error, Result};
+
+/// Command-line overrides and controls of one run.
+#[derive(Clone, Debug, Default)]
+pub struct TrainOptions {
+    pub dataset: Option<PathBuf>,
+    pub max_steps: Option<u64>,
+    pub out_dir: Option<PathBuf>,
+    pub resume: bool,
+    /// Set to stop cleanly (save, then return) at the next step boundary.
+    pub stop: Option<Arc<AtomicBool>>,
+    /// Draw a progress bar (on stderr).
+    pub progress: bool,
+}
+
+/// What a finished (or stopped) run reports.
+#[derive(Clone, Debug)]
+pub struct TrainSummary {
+    pub out_dir: PathBuf,
+    pub steps: u64,
+    pub epochs: u64,
+    pub first_loss: f64,
+    pub last_loss: f64,
+    pub best_val_loss: Option<f64>,
+    pub samples_per_s: f64,
+    pub stopped_early: bool,
+}
+
+/// A seed for step `step` of a run seeded with `seed` (splitmix64 of both).
+fn step_seed(seed: u64, step: u64) -> u64 {
+    let mut z = seed
+        .wrapping_add(step.wrapping_mul(0x9E37_79B9_7F4A_7C15))
+        .wrapping_add(0x6A09_E667_F3BC_C909);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+fn to_obs_batch(
+    policy_cfg: &crate::config::PolicyConfig,
+    b: &Batch,
+    dev: &Device,
+) -> Result<(ObsBatch, Tensor)> {
+    let mut obs = ObsBatch::default();
+    for c in &policy_cfg.obs.cameras {
+        let a = b
+            .obs
+            .get(&c.name)
+            .ok_or_else(|| Error::input(format!("batch has no camera `{}`", c.name)))?;
+        obs.images.insert(c.name.clone(), a.to_tensor(dev)?);
+    }
+    for l in &policy_cfg.obs.low_dim {
+        let a = b
+            .obs
+            .get(&l.name)
+            .ok_or_else(|| Error::input(format!("batch has no low-dim key `{}`", l.name)))?;
+        obs.low_dim.insert(l.name.clone(), a.to_tensor(dev)?);
+    }
+    Ok((obs, b.action.to_tensor(dev)?))
+}
+
+/// Fits the normalizer on the training buffer: every low-dim key and `action`.
+fn fit_normalizer(
+    cfg: &TrainConfig,
+    ds: &SequenceDataset,
+    dev: &Device,
+) -> Result<LinearNormalizer> {
+    let mut n = LinearNormalizer::default();
+    let buf = ds.buffer();
+    for l in &cfg.policy.obs.low_dim {
+        n.insert(
+            l.name.clone(),
+            Affine::fit(&buf.rows_tensor(&l.name, dev)?, cfg.normalizer)?,
+        );
+    }
+    n.insert(
+        "action",
+        Affine::fit(&buf.rows_tensor("action", dev)?, cfg.normalizer)?,
+    );
+    Ok(n)
+}
+
+/// (step, loss) points of a curve.
+type Series = Vec<(u64, f64)>;
+
+struct CsvLog {
+    file: std::fs::File,
+}
+
+const CSV_HEADER: &str = "step,epoch,loss,lr,grad_norm,ema_decay,val_loss,samples_per_s,elapsed_s";
+
+impl CsvLog {
+    /// Opens the log; on resume keeps only the rows up to `resume_step`.
+    fn open(path: &Path, resume_step: Option<u64>) -> Result<(Self, Series, Series)> {
+        let io = |e| Error::Io {
+            path: path.into(),
+            source: e,
+        };
+        let mut kept = vec![CSV_HEADER.to_string()];
+        let (mut train, mut val) = (vec![], vec![]);
+        if let (Some(rs), Ok(text)) = (resume_step, std::fs::read_to_string(path)) {
+            for line in text.lines().skip(1) {
+                let f: Vec<&str> = line.split(',').collect();
+                let step: u64 = f.first().and_then(|s| s.parse().ok()).unwrap_or(u64::MAX);
+                if step <= rs {
+                    kept.push(line.to_string());
+                    if let Some(l) = f.get(2).and_then(|s| s.parse().ok()) {
+                        train.push((step, l));
+                    }
+                    if let Some(v) = f.get(6).and_then(|s| s.parse().ok()) {
+                        val.push((step, v));
+                    }
+                }
+            }
+        }
+        let mut file = std::fs::File::create(path).map_err(io)?;
+        writeln!(file, "{}", kept.join("\n")).map_err(io)?;
+        Ok((Self { file }, train, val))
+    }
+
+    fn row(&mut self, fields: &[String]) {
+        let _ = writeln!(self.file, "{}", fields.join(","));
+        let _ = self.file.flush();
+    }
+}
+
+fn named_vars(vm: &candle_nn::VarMap) -> Result<BTreeMap<String, Var>> {
+    let d = vm
+        .data()
+        .lock()
+        .map_err(|_| Error::config("VarMap lock poisoned"))?;
+    Ok(d.iter().map(|(k, v)| (k.clone(), v.clone())).collect())
+}
+
+struct Run<'a> {
+    cfg: &'a TrainConfig,
+    out: PathBuf,
+    policy: Policy,
+    vars: BTreeMap<String, Var>,
+    opt: AdamW,
+    ema: Ema,
+    step: u64,
+    epoch: u64,
+    batch_in_epoch: usize,
+    best_val: Option<f64>,
+}
+
+impl Run<'_> {
+    fn shipped_weights(&self) -> Result<BTreeMap<String, Tensor>> {
+        if self.cfg.use_ema {
+            Ok(self.ema.weights.clone())
+        } else {
+            self.vars
+                .iter()
+                .map(|(k, v)| Ok((k.clone(), v.as_tensor().detach().copy()?)))
+                .collect()
+        }
+    }
+
+    fn meta(&self, extra: &[(&str, String)]) -> BTreeMap<String, String> {
+        let mut m = BTreeMap::new();
+        m.insert("train.name".into(), self.cfg.name.clone());
+        m.insert("train.step".into(), self.step.to_string());
+        m.insert("train.epoch".into(), self.epoch.to_string());
+        m.insert(
+            "train.weights".into(),
+            if self.cfg.use_ema { "ema" } else { "raw" }.into(),
+        );
+        for (k, v) in extra {
+            m.insert((*k).into(), v.clone());
+        }
+        m
+    }
+
+    fn save_policy(&self, name: &str, extra: &[(&str, String)]) -> Result<()> {
+        self.policy.save(
+            &self.out.join(name),
+            self.shipped_weights()?,
+            &self.meta(extra),
+        )
+    }
+
+    /// Everything `--resume` needs.
+    fn save_state(&self) -> Result<()> {
+        let mut t = BTreeMap::new();
+        for (k, v) in &self.vars {
+            t.insert(format!("raw.{k}"), v.as_tensor().detach().copy()?);
+        }
+        for (k, v) in &self.ema.weights {
+            t.insert(format!("ema.{k}"), v.clone());
+        }
+        t.extend(self.opt.state_tensors()?);
+        let mut meta: std::collections::HashMap<String, String> = std::collections::HashMap::new();
+        meta.insert("step".into(), self.step.to_string());
+        meta.insert("epoch".into(), self.epoch.to_string());
+        meta.insert("batch_in_epoch".into(), self.batch_in_epoch.to_string());
+        meta.insert("ema_updates".into(), self.ema.updates().to_string());
+        meta.insert(
+            "best_val".into(),
+            self.best_val.map(|v| v.to_string()).unwrap_or_default(),
+        );
+        meta.insert("name".into(), self.cfg.name.clone());
+        let path = self.out.join("latest.state.safetensors");
+        let tmp = self.out.join("latest.state.safetensors.tmp");
+        let data: Vec<(String, Tensor)> = t.into_iter().collect();
+        safetensors::tensor::serialize_to_file(
+            data.iter().map(|(k, v)| (k.as_str(), v)),
+            Some(meta),
+            &tmp,
+        )
+        .map_err(|e| Error::checkpoint(&path, format!("cannot write: {e}")))?;
+        std::fs::rename(&tmp, &path).map_err(|e| Error::Io {
+            path: path.clone(),
+            source: e,
+        })?;
+        Ok(())
+    }
+
+    fn load_state(&mut self) -> Result<()> {
+        let path = self.out.join("latest.state.safetensors");
+        let bytes = std::fs::read(&path).map_err(|e| Error::Io {
+            path: path.clone(),
+            source: e,
+        })?;
+        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+            .map_err(|e| Error::checkpoint(&path, format!("not a training state file: {e}")))?;
+        let meta = meta.metadata().clone().unwrap_or_default();
+        let get = |k: &str| -> Result<u64> {
+            meta.get(k)
+                .and_then(|v| v.parse().ok())
+                .ok_or_else(|| Error::checkpoint(&path, format!("training state has no `{k}`")))
+        };
+        if meta.get("name") != Some(&self.cfg.name) {
+            return Err(Error::checkpoint(
+                &path,
+                format!(
+                    "belongs to run `{}`, not `{}`",
+                    meta.get("name").cloned().unwrap_or_default(),
+                    self.cfg.name
+                ),
+            ));
+        }
+        let ts = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)?;
+        for (k, v) in &self.vars {
+            let t = ts.get(&format!("raw.{k}")).ok_or_else(|| {
+                Error::checkpoint(
+                    &path,
+                    format!("no weight `raw.{k}` (was the model config changed?)"),
+                )
+            })?;
+            if t.dims() != v.dims() {
+                return Err(Error::checkpoint(
+                    &path,
+                    format!(
+                        "`raw.{k}` has shape {:?}, the model has {:?}",
+                        t.dims(),
+                        v.dims()
+                    ),
+                ));
+            }
+            v.set(t)?;
+        }
+        let ema: BTreeMap<String, Tensor> = self
+            .vars
+            .keys()
+            .map(|k| {
+                ts.get(&format!("ema.{k}"))
+                    .cloned()
+                    .map(|t| (k.clone(), t))
+                    .ok_or_else(|| Error::checkpoint(&path, format!("no EMA weight `ema.{k}`")))
+            })
+            .collect::<Result<_>>()?;
+        self.step = get("step")?;
+        self.ema.restore(ema, get("ema_updates")?);
+        self.opt.load_state(&ts, self.step)?;
+        self.epoch = get("epoch")?;
+        self.batch_in_epoch = get("batch_in_epoch")? as usize;
+        self.best_val = meta.get("best_val").and_then(|v| v.parse().ok());
+        Ok(())
+    }
+
+    /// Mean denoising loss of the shipped weights on (up to `val_batches`) validation batches,
+    /// with a fixed RNG so that values are comparable across epochs.
+    fn validate(&self, val: &SequenceDataset) -> Result<Option<f64>> {
+        if val.is_empty() {
+            return Ok(None);
+        }
+        let p = Policy::from_tensors(
+            self.policy.config().clone(),
+            self.shipped_weights()?,
+            self.policy.normalizer().clone(),
+            &Device::Cpu,
+        )?;
+        let plan = EpochPlan::new(val.len(), self.cfg.batch_size, None, false);
+        let n = if self.cfg.val_batches == 0 {
+            plan.n_batches()
+        } else {
+            plan.n_batches().min(self.cfg.val_batches)
+        };
+        let mut rng = StdRng::seed_from_u64(step_seed(self.cfg.seed, u64::MAX));
+        let mut total = 0.0;
+        for b in 0..n {
+            let batch = val.batch(plan.batch(b))?;
+            let (obs, act) = to_obs_batch(p.config(), &batch, &Device::Cpu)?;
+            total += p.loss_t(&obs, &act, &mut rng, false)?.to_scalar::<f32>()? as f64;
+        }
+        Ok(Some(total / n.max(1) as f64))
+    }
+}
+
+/// Trains the policy described by `cfg`.
+pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
+    let mut cfg = cfg.clone();
+    if let Some(d) = &opts.dataset {
+        cfg.dataset.path = d.clone();
+    }
+    if let Some(m) = opts.max_steps {
+        cfg.max_steps = Some(m);
+    }
+    if let Some(o) = &opts.out_dir {
+        cfg.out_dir = Some(o.clone());
+    }
+    cfg.validate()?;
+    let out = cfg.out_dir();
+    std::fs::create_dir_all(&out).map_err(|e| Error::Io {
+        path: out.clone(),
+        source: e,
+    })?;
+    let state_path = out.join("latest.state.safetensors");
+    if !opts.resume && state_path.exists() {
+        return Err(Error::config(format!(
+            "{} already holds a run: pass --resume to continue it, or choose another --out",
+            out.display()
+        )));
+    }
+    if opts.resume && !state_path.exists() {
+        return Err(Error::config(format!(
+            "--resume: {} does not exist",
+            state_path.display()
+        )));
+    }
+    let yaml = serde_yaml::to_string(&cfg).map_err(|e| Error::config(e.to_string()))?;
+    std::fs::write(out.join("config.yaml"), yaml).map_err(|e| Error::Io {
+        path: out.join("config.yaml"),
+        source: e,
+    })?;
+
+    let dev = Device::Cpu;
+    let seq = SequenceConfig::for_policy(&cfg.policy);
+    let data = cfg.dataset.load(&cfg.policy.obs, &seq)?;
+    if data.train.is_empty() {
+        return Err(Error::dataset(
+            &cfg.dataset.path,
+            "no training windows (too few or too short episodes?)",
+        ));
+    }
+    let normalizer = fit_normalizer(&cfg, &data.train, &dev)?;
+    let (policy, varmap) = Policy::init_trainable(cfg.policy.clone(), normalizer, cfg.seed, &dev)?;
+    let vars = named_vars(&varmap)?;
+    let opt = AdamW::new(vars.clone(), cfg.optimizer.clone())?;
+    let ema = Ema::new(&vars, cfg.ema.clone())?;
+    let mut run = Run {
+        cfg: &cfg,
+        out: out.clone(),
+        policy,
+        vars,
+        opt,
+        ema,
+        step: 0,
+        epoch: 0,
+        batch_in_epoch: 0,
+        best_val: None,
+    };
+    if opts.resume {
+        run.load_state()?;
+    }
+    let (mut log, mut train_pts, mut val_pts) =
+        CsvLog::open(&out.join("train_log.csv"), opts.resume.then_some(run.step))?;
+
+    let bs = cfg.batch_size;
+    let per_epoch = EpochPlan::new(data.train.len(), bs, None, false).n_batches() as u64;
+    let total_steps = per_epoch * cfg.num_epochs;
+    let max_steps = cfg.max_steps.unwrap_or(u64::MAX).min(total_steps);
+    let bar = if opts.progress {
+        ProgressBar::new(max_steps)
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} {msg} [{bar:25}] {pos}/{len} steps, {per_sec}, ETA {eta}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_position(run.step);
+    let t0 = Instant::now();
+    let (mut first_loss, mut last_loss) = (f64::NAN, f64::NAN);
+    let mut samples_done = 0usize;
+    let mut stopped = false;
+    let stop_requested = || {
+        opts.stop
+            .as_ref()
+            .map(|s| s.load(Ordering::SeqCst))
+            .unwrap_or(false)
+    };
+
+    'epochs: while run.epoch < cfg.num_epochs {
+        let plan = EpochPlan::new(data.train.len(), bs, Some((cfg.seed, run.epoch)), false);
+        while run.batch_in_epoch < plan.n_batches() {
+            if run.step >= max_steps || stop_requested() {
+                stopped = run.step < total_steps;
+                break 'epochs;
+            }
+            let batch = data.train.batch(plan.batch(run.batch_in_epoch))?;
+            let (obs, act) = to_obs_batch(&cfg.policy, &batch, &dev)?;
+            let mut rng = StdRng::seed_from_u64(step_seed(cfg.seed, run.step));
+            crate::nn::seed_dropout(step_seed(cfg.seed ^ 0xD0D0, run.step));
+            let tp = Instant::now();
+            let loss = run.policy.loss(&obs, &act, &mut rng)?;
+            let loss_v = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+            let t_fwd = tp.elapsed().as_secs_f64();
+            if !loss_v.is_finite() {
+                return Err(Error::input(format!(
+                    "loss is {loss_v} at step {}: training diverged (lower the learning rate)",
+                    run.step
+                )));
+            }
+            let tp = Instant::now();
+            let grads = loss.backward()?;
+            let t_bwd = tp.elapsed().as_secs_f64();
+            let tp = Instant::now();
+            let lr = lr_at(
+                cfg.lr_schedule,
+                cfg.optimizer.lr,
+                run.step,
+                cfg.lr_warmup_steps,
+                total_steps,
+            );
+            let gnorm = run.opt.step(&grads, lr)?;
+            let decay = run.ema.update(&run.vars)?;
+            if std::env::var_os("MTDP_PROFILE").is_some() {
+                eprintln!(
+                    "step {}: forward {:.0} ms, backward {:.0} ms, optimizer+ema {:.0} ms",
+                    run.step,
+                    t_fwd * 1e3,
+                    t_bwd * 1e3,
+                    tp.elapsed().as_secs_f64() * 1e3
+                );
+            }
+            run.step += 1;
+            run.batch_in_epoch += 1;
+            samples_done += batch.len();
+            if first_loss.is_nan() {
+                first_loss = loss_v;
+            }
+            last_loss = loss_v;
+            let sps = samples_done as f64 / t0.elapsed().as_secs_f64().max(1e-9);
+            if run.step % cfg.log_every_steps == 0 || run.step == 1 {
+                train_pts.push((run.step, loss_v));
+                log.row(&[
+                    run.step.to_string(),
+                    run.epoch.to_string(),
+                    format!("{loss_v:.6}"),
+                    format!("{lr:.6e}"),
+                    format!("{gnorm:.4}"),
+                    format!("{decay:.6}"),
+                    String::new(),
+                    format!("{sps:.1}"),
+                    format!("{:.1}", t0.elapsed().as_secs_f64()),
+                ]);
+            }
+            bar.set_message(format!(
+                "epoch {} loss {loss_v:.4} lr {lr:.2e} {sps:.0} samples/s",
+                run.epoch
+            ));
+            bar.set_position(run.step);
+        }
+        run.epoch += 1;
+        run.batch_in_epoch = 0;
+        let e = run.epoch;
+        if e % cfg.val_every_epochs == 0 || e == cfg.num_epochs {
+            if let Some(v) = run.validate(&data.val)? {
+                val_pts.push((run.step, v));
+                log.row(&[
+                    run.step.to_string(),
+                    (e - 1).to_string(),
+                    String::new(),
+                    String::new(),
+                    String::new(),
+                    String::new(),
+                    format!("{v:.6}"),
+                    String::new(),
+                    format!("{:.1}", t0.elapsed().as_secs_f64()),
+                ]);
+                if run.best_val.map(|b| v < b).unwrap_or(true) {
+                    run.best_val = Some(v);
+                    run.save_policy("best.safetensors", &[("train.val_loss", v.to_string())])?;
+                }
+            }
+        }
+        if e % cfg.checkpoint_every_epochs == 0 {
+            run.save_policy(&format!("epoch_{e:04}.safetensors"), &[])?;
+        }
+        run.save_policy("latest.safetensors", &[])?;
+        run.save_state()?;
+        let _ = loss_curve(&out.join("loss.png"), &train_pts, &val_pts);
+    }
+    run.save_policy("latest.safetensors", &[])?;
+    run.save_state()?;
+    let _ = loss_curve(&out.join("loss.png"), &train_pts, &val_pts);
+    bar.finish_and_clear();
+    Ok(TrainSummary {
+        out_dir: out,
+        steps: run.step,
+        epochs: run.epoch,
+        first_loss,
+        last_loss,
+        best_val_loss: run.best_val,
+        samples_per_s: samples_done as f64 / t0.elapsed().as_secs_f64().max(1e-9),
+        stopped_early: stopped,
+    })
+}
