@@ -18,7 +18,7 @@ use ros2_client::log::LogLevel;
 use ros2_client::qos::{History, WhenFull};
 use ros2_client::{
     Context, MessageTypeName, Name, Node, NodeLoggingHandle, NodeName, NodeOptions, QosProfile,
-    RosoutRaw, ServiceMapping, ServiceTypeName,
+    RosoutRaw, ServiceTypeName,
 };
 use rustdds::DomainParticipantBuilder;
 use serde::de::DeserializeOwned;
@@ -402,17 +402,17 @@ pub fn start(
     let reset_name = topic("~/reset");
     let rn = Name::parse(&reset_name).map_err(|e| anyhow!("`{reset_name}`: {e:?}"))?;
     let sq = QosProfile::publisher_default().history(History::KeepLast { depth: 10 });
-    let server = node.create_server::<TriggerRequest, TriggerResponse>(
-        ServiceMapping::Enhanced,
-        &rn,
-        &ServiceTypeName::new("std_srvs", "Trigger"),
-        sq.clone(),
-        sq,
-    )?;
-    {
+    for mapping in params.reset_service_mapping.mappings() {
+        let server = node.create_server::<TriggerRequest, TriggerResponse>(
+            mapping,
+            &rn,
+            &ServiceTypeName::new("std_srvs", "Trigger"),
+            sq.clone(),
+            sq.clone(),
+        )?;
         let (sh, lg) = (shared.clone(), log.clone());
         std::thread::Builder::new()
-            .name("reset".into())
+            .name(format!("reset {mapping:?}"))
             .spawn(move || loop {
                 match block_on(server.async_receive_request()) {
                     Ok((id, _req)) => {
@@ -432,8 +432,10 @@ pub fn start(
                         }
                     }
                     Err(e) => {
-                        tracing::warn!("reset request: {e:?}");
-                        std::thread::sleep(Duration::from_millis(10));
+                        // with both mappings served, each server also sees (and cannot decode)
+                        // the other mapping's requests
+                        tracing::debug!("reset request ({mapping:?} mapping): {e:?}");
+                        std::thread::sleep(Duration::from_millis(1));
                     }
                 }
             })?;

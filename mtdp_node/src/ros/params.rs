@@ -51,6 +51,35 @@ pub enum ProprioType {
     Float32MultiArray,
 }
 
+/// How `~/reset` maps std_srvs/Trigger onto DDS topics. RMW implementations differ:
+/// rmw_fastrtps (the Jazzy default) uses the "enhanced" RPC-over-DDS mapping (request id in
+/// the sample's inline QoS), rmw_cyclonedds puts a 16-byte request header in the payload.
+/// `Both` serves the two on the same topics (each server ignores requests it cannot decode).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ServiceMappingChoice {
+    Both,
+    Enhanced,
+    Cyclone,
+}
+
+impl ServiceMappingChoice {
+    pub fn mappings(self) -> Vec<ros2_client::ServiceMapping> {
+        use ros2_client::ServiceMapping as M;
+        match self {
+            Self::Both => vec![M::Enhanced, M::Cyclone],
+            Self::Enhanced => vec![M::Enhanced],
+            Self::Cyclone => vec![M::Cyclone],
+        }
+    }
+    fn name(self) -> &'static str {
+        match self {
+            Self::Both => "both",
+            Self::Enhanced => "enhanced",
+            Self::Cyclone => "cyclone",
+        }
+    }
+}
+
 /// Every parameter of the node, typed.
 #[derive(Clone, Debug)]
 pub struct NodeParams {
@@ -77,6 +106,7 @@ pub struct NodeParams {
     pub proprio_qos: TopicQos,
     pub action_qos: TopicQos,
     pub diagnostics_period_s: f64,
+    pub reset_service_mapping: ServiceMappingChoice,
 }
 
 /// Names of all parameters, for warnings about unknown ones.
@@ -104,6 +134,7 @@ pub const NAMES: &[&str] = &[
     "action_qos_reliability",
     "action_qos_depth",
     "diagnostics_period_s",
+    "reset_service_mapping",
     "use_sim_time",
 ];
 
@@ -256,7 +287,19 @@ impl NodeParams {
         if image_topics.iter().any(|t| t.is_empty()) {
             return Err(perr("image_topics", "empty topic name"));
         }
+        let reset_service_mapping = match r.string("reset_service_mapping")?.as_deref() {
+            None | Some("both") => ServiceMappingChoice::Both,
+            Some("enhanced") => ServiceMappingChoice::Enhanced,
+            Some("cyclone") => ServiceMappingChoice::Cyclone,
+            Some(o) => {
+                return Err(perr(
+                    "reset_service_mapping",
+                    format!("`{o}`: expected both, enhanced or cyclone"),
+                ))
+            }
+        };
         Ok(Self {
+            reset_service_mapping,
             checkpoint,
             sampler,
             num_inference_steps,
@@ -409,6 +452,10 @@ impl NodeParams {
             ("action_qos_reliability", P::String(rel(self.action_qos))),
             ("action_qos_depth", P::Integer(self.action_qos.depth as i64)),
             ("diagnostics_period_s", P::Double(self.diagnostics_period_s)),
+            (
+                "reset_service_mapping",
+                P::String(self.reset_service_mapping.name().into()),
+            ),
         ]
     }
 }

@@ -20,6 +20,11 @@ use msg_bridge::msg::sensor_msgs::{Image, JointState};
 use msg_bridge::msg::std_msgs::Header;
 use msg_bridge::msg::trajectory_msgs::JointTrajectory;
 use msg_bridge::msg::RosType;
+use mtdp::ros::args::{parse_args, RawValue};
+use mtdp::ros::node::{make_context, start, ObsLayout, RunningNode};
+use mtdp::ros::params::NodeParams;
+use mtdp::ros::worker::{ChunkPredictor, ObsWindow};
+use std::collections::BTreeMap;
 
 /// A domain id for test number `idx` of this process (0..=232, away from 0).
 pub fn domain_for(idx: u32) -> u16 {
@@ -184,4 +189,54 @@ pub fn chunks_after(log: &Log<JointTrajectory>, t: Instant) -> Vec<JointTrajecto
 
 pub fn last_diag(log: &Log<DiagnosticArray>) -> Option<DiagnosticArray> {
     log.lock().last().map(|(_, d)| d.clone())
+}
+
+pub const TA: usize = 4;
+
+/// Stand-in predictor for the DDS loop tests. Each action row = [newest proprio x, newest image mean]: traceable to its observations.
+pub struct Echo;
+impl ChunkPredictor for Echo {
+    fn predict(&mut self, obs: &ObsWindow, _seed: u64) -> anyhow::Result<Vec<f32>> {
+        let x = obs.low_dim[obs.low_dim.len() - 2];
+        let img = &obs.images[0];
+        let plane = img.len() / 2; // To = 2
+        let mean = img[plane..].iter().sum::<f32>() / plane as f32;
+        std::thread::sleep(Duration::from_millis(5));
+        Ok([x, mean].repeat(TA))
+    }
+}
+
+pub fn start_node(domain: u16) -> RunningNode {
+    let ros = parse_args(
+        ["--ros-args", "-r", "__node:=mtdp_node"]
+            .iter()
+            .map(|s| s.to_string()),
+    )
+    .unwrap();
+    let s = |v: &str| RawValue::String(v.into());
+    let arr = |v: &[&str]| RawValue::Array(v.iter().map(|x| s(x)).collect());
+    let raw: BTreeMap<String, RawValue> = [
+        ("checkpoint", s("unused.safetensors")),
+        ("image_topics", arr(&["/top/image_raw"])),
+        ("proprio_joint_names", arr(&["agent_x", "agent_y"])),
+        ("action_joint_names", arr(&["action_x", "action_y"])),
+        ("n_action_steps", RawValue::Int(TA as i64)),
+        ("sampler", s("ddim")),
+        ("num_inference_steps", RawValue::Int(10)),
+        ("timestep_spacing", s("trailing")),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect();
+    let params = NodeParams::from_raw(&raw).unwrap();
+    let ctx = make_context(domain, true).unwrap();
+    let layout = ObsLayout {
+        cameras: vec![("top".into(), 8, 8)],
+        low_dim: 2,
+        n_obs_steps: 2,
+        action_dim: 2,
+    };
+    let node = start(&ctx, &ros, &params, &layout, Box::new(Echo)).unwrap();
+    std::mem::forget(ctx); // keep the participant for the whole test process
+    node
 }
