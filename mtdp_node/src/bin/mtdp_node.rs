@@ -26,7 +26,7 @@ fn main() -> ExitCode {
         .with_writer(std::io::stderr)
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_env("MTDP_LOG").unwrap_or_else(|_| {
-                tracing_subscriber::EnvFilter::new("info,rustdds=warn,ros2_client=warn")
+                tracing_subscriber::EnvFilter::new("info,rustdds=error,ros2_client=error")
             }),
         )
         .init();
