@@ -2,7 +2,8 @@
 
     ros2 launch launch/mtdp_sim.launch.py params_file:=config/pusht_lowdim_mtdp.yaml task:=pusht
 
-Arguments: `params_file` (the node's parameter file), `task` (the bridge's task: pusht, lift,
+Arguments: `params_file` (the node's parameter file; default: the installed
+`share/mtdp_node/config/pusht_lowdim_mtdp.yaml`), `task` (the bridge's task: pusht, lift,
 can, square, tool_hang, transport), `episodes`, `node_exe` (the node binary; default: the
 installed `lib/mtdp_node/mtdp_node`, i.e. `ros2 run mtdp_node mtdp_node`).
 """
@@ -10,7 +11,8 @@ installed `lib/mtdp_node/mtdp_node`, i.e. `ros2 run mtdp_node mtdp_node`).
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, ExecuteProcess
 from launch.conditions import IfCondition, UnlessCondition
-from launch.substitutions import LaunchConfiguration, PythonExpression
+from launch.substitutions import LaunchConfiguration, PathJoinSubstitution, PythonExpression
+from launch_ros.substitutions import FindPackageShare
 
 
 def generate_launch_description():
@@ -20,7 +22,10 @@ def generate_launch_description():
     node_exe = LaunchConfiguration("node_exe")
     use_installed = PythonExpression(["'", node_exe, "' == ''"])
     return LaunchDescription([
-        DeclareLaunchArgument("params_file", default_value="config/pusht_lowdim_mtdp.yaml"),
+        DeclareLaunchArgument(
+            "params_file",
+            default_value=PathJoinSubstitution([FindPackageShare("mtdp_node"), "config", "pusht_lowdim_mtdp.yaml"]),
+        ),
         DeclareLaunchArgument("task", default_value="pusht"),
         DeclareLaunchArgument("episodes", default_value="50"),
         DeclareLaunchArgument("node_exe", default_value=""),
