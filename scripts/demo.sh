@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# The main job: simulated PushT episodes driven by the Rust policy node over ROS 2 topics.
+#   scripts/demo.sh [--task pusht] [--model mtdp|mtdp_i|dp_transformer|...] [--episodes N]
+#                   [--params FILE] [--out DIR] [--seed S]
+# Starts target/release/mtdp_node with config/<task>_lowdim_<model>.yaml (loopback DDS, a
+# fresh ROS_DOMAIN_ID), runs the simulator bridge for N episodes, prints the results table and
+# writes a rollout video of the first episode under --out.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+task=pusht model=mtdp episodes=3 out=out/demo params="" seed=100000
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --task) task=$2; shift 2 ;;
+    --model) model=$2; shift 2 ;;
+    --episodes) episodes=$2; shift 2 ;;
+    --params) params=$2; shift 2 ;;
+    --out) out=$2; shift 2 ;;
+    --seed) seed=$2; shift 2 ;;
+    *) echo "demo.sh: unknown option $1" >&2; exit 2 ;;
+  esac
+done
+[ -n "$params" ] || params=config/${task}_lowdim_${model}.yaml
+[ -f "$params" ] || { echo "demo.sh: no parameter file $params (see config/)" >&2; exit 2; }
+node=target/release/mtdp_node
+py=.venv/bin/python
+[ -x "$node" ] || { echo "demo.sh: $node is missing: run make setup" >&2; exit 2; }
+[ -x "$py" ] || { echo "demo.sh: $py is missing: run make setup" >&2; exit 2; }
+mkdir -p "$out"
+export ROS_DOMAIN_ID=${ROS_DOMAIN_ID:-$(( 100 + $$ % 100 ))}
+export ROS_LOCALHOST_ONLY=1
+export MUJOCO_GL=${MUJOCO_GL:-egl}
+echo "demo: task $task, params $params, $episodes episode(s), ROS_DOMAIN_ID $ROS_DOMAIN_ID"
+"$node" --ros-args --params-file "$params" > "$out/node.log" 2>&1 &
+node_pid=$!
+trap 'kill $node_pid 2>/dev/null || true; wait $node_pid 2>/dev/null || true' EXIT
+"$py" -m sim_bridge_py run --task "$task" --episodes "$episodes" --seed "$seed" --out "$out" \
+  --video 0 --wait-for-node 60
+echo "demo: results and video in $out (node log: $out/node.log)"
