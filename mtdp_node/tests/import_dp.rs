@@ -228,6 +228,7 @@ fn imported_policies_reproduce_the_reference_predictions() {
         };
         let chunk = policy.predict(&obs, &opts).unwrap();
         let err = max_abs(&chunk.action_pred, &exp["action_pred"]);
+        eprintln!("{name}: Policy::predict max |action_pred - reference| = {err:e}");
         assert!(err < 1e-2, "{name} action_pred: max abs error {err}");
         let (to, ta) = (policy.config().n_obs_steps, policy.config().n_action_steps);
         if name.contains("unet") {
