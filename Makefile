@@ -37,6 +37,8 @@ lint:
 
 test-rust: venv
 	cargo test --locked --workspace
+	# the node against a Python Cyclone DDS peer (the DDS rmw_cyclonedds uses)
+	MTDP_CYCLONE_PYTHON=$(PY) cargo test --locked -p mtdp_node --test ros_cyclone -- --ignored
 
 test-python: setup
 	$(PY) -m pytest -q sim_bridge_py/tests tests

@@ -76,8 +76,12 @@ pub struct PolicyConfig {
     pub horizon: usize,
     /// Observation steps the policy is conditioned on (To).
     pub n_obs_steps: usize,
-    /// Actions executed per chunk (Ta): steps [To-1, To-1+Ta) of the prediction.
+    /// Actions executed per chunk (Ta): steps [start, start+Ta) of the prediction.
     pub n_action_steps: usize,
+    /// First executed step of the prediction; default To-1 (diffusion_policy's transformer
+    /// convention). diffusion_policy's UNet lowdim policy without `oa_step_convention` uses To.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action_start: Option<usize>,
     pub action_dim: usize,
     pub obs: ObsSpec,
     /// Free-form name of the task this policy was trained on (e.g. `pusht_lowdim`).
@@ -86,16 +90,23 @@ pub struct PolicyConfig {
 }
 
 impl PolicyConfig {
+    /// The first executed step of a predicted trajectory.
+    pub fn action_start(&self) -> usize {
+        self.action_start
+            .unwrap_or(self.n_obs_steps.saturating_sub(1))
+    }
+
     /// Checks that the parts agree with each other; the error names the field.
     pub fn validate(&self) -> Result<()> {
         let fail = |m: String| Err(Error::config(m));
         if self.horizon == 0 || self.n_obs_steps == 0 || self.n_action_steps == 0 {
             return fail("horizon, n_obs_steps and n_action_steps must be positive".into());
         }
-        if self.n_obs_steps - 1 + self.n_action_steps > self.horizon {
+        if self.action_start() + self.n_action_steps > self.horizon {
             return fail(format!(
-                "n_obs_steps - 1 + n_action_steps ({}) exceeds horizon ({})",
-                self.n_obs_steps - 1 + self.n_action_steps,
+                "action_start + n_action_steps ({} + {}) exceeds horizon ({})",
+                self.action_start(),
+                self.n_action_steps,
                 self.horizon
             ));
         }

@@ -45,7 +45,8 @@ pub struct PredictOptions {
 /// What one prediction returns, in action units.
 #[derive(Clone, Debug)]
 pub struct ActionChunk {
-    /// The executed steps [To-1, To-1+Ta): (B, Ta, action_dim).
+    /// The executed steps [start, start+Ta) (start = To-1 unless the config says otherwise):
+    /// (B, Ta, action_dim).
     pub action: Tensor,
     /// The whole predicted horizon: (B, horizon, action_dim).
     pub action_pred: Tensor,
@@ -327,8 +328,7 @@ impl Policy {
             x = sampler.step(&out, i, &x, noise.as_ref())?;
         }
         let action_pred = self.normalizer.get("action")?.unnormalize(&x)?;
-        let start = self.cfg.n_obs_steps - 1;
-        let action = action_pred.narrow(1, start, self.cfg.n_action_steps)?;
+        let action = action_pred.narrow(1, self.cfg.action_start(), self.cfg.n_action_steps)?;
         Ok(ActionChunk {
             action,
             action_pred,

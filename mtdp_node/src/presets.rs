@@ -204,6 +204,7 @@ pub fn policy_config(preset_name: &str, model: &str) -> Result<PolicyConfig> {
         horizon,
         n_obs_steps: s.to,
         n_action_steps: s.ta,
+        action_start: None,
         action_dim: s.action,
         obs: ObsSpec {
             cameras: vec![],

@@ -230,18 +230,18 @@ fn imported_policies_reproduce_the_reference_predictions() {
         let err = max_abs(&chunk.action_pred, &exp["action_pred"]);
         eprintln!("{name}: Policy::predict max |action_pred - reference| = {err:e}");
         assert!(err < 1e-2, "{name} action_pred: max abs error {err}");
-        let (to, ta) = (policy.config().n_obs_steps, policy.config().n_action_steps);
+        // The reference UNet lowdim policy (oa_step_convention = false) executes steps
+        // [To, To+Ta), the transformer [To-1, To-1+Ta): the imported config says which
+        // (`action_start`), so the executed actions equal the fixture's for both.
         if name.contains("unet") {
-            // The reference UNet lowdim policy (oa_step_convention = false) executes steps
-            // [To, To+Ta): the fixture's `action` is that slice (verified in the oracle test).
-            // Our config always executes [To-1, To-1+Ta) (see the import's `dp.note`).
-            let ours = exp["action_pred"].narrow(1, to - 1, ta).unwrap();
-            let err = max_abs(&chunk.action, &ours);
-            assert!(err < 1e-2, "{name} action: max abs error {err}");
-        } else {
-            let err = max_abs(&chunk.action, &exp["action"]);
-            assert!(err < 1e-2, "{name} action: max abs error {err}");
+            assert_eq!(
+                policy.config().action_start,
+                Some(policy.config().n_obs_steps)
+            );
         }
+        let err = max_abs(&chunk.action, &exp["action"]);
+        eprintln!("{name}: Policy::predict max |action - reference| = {err:e}");
+        assert!(err < 1e-2, "{name} action: max abs error {err}");
     }
 }
 

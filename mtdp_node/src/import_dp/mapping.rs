@@ -219,6 +219,7 @@ pub fn policy_config(cfg: &Json, tensors: &BTreeMap<String, Tensor>) -> Result<M
     let n_obs_steps = pnum("n_obs_steps")?;
     let n_action_steps = pnum("n_action_steps")?;
     let mut notes = vec![];
+    let mut action_start = None;
 
     let obs_dim = pnum("obs_dim")?;
     let action_dim = pnum("action_dim")?;
@@ -261,10 +262,10 @@ pub fn policy_config(cfg: &Json, tensors: &BTreeMap<String, Tensor>) -> Result<M
             )));
         }
         if !pflag("oa_step_convention", false)? {
+            action_start = Some(n_obs_steps);
             notes.push(format!(
                 "cfg.policy.oa_step_convention is false: diffusion_policy executes predicted \
-                 steps [To, To+Ta) = [{n_obs_steps}, {}); this checkpoint executes \
-                 [To-1, To-1+Ta) like the other policies (action_pred is unaffected).",
+                 steps [To, To+Ta) = [{n_obs_steps}, {}); so does this checkpoint (action_start).",
                 n_obs_steps + n_action_steps
             ));
         }
@@ -332,6 +333,7 @@ pub fn policy_config(cfg: &Json, tensors: &BTreeMap<String, Tensor>) -> Result<M
         horizon,
         n_obs_steps,
         n_action_steps,
+        action_start,
         action_dim,
         obs: ObsSpec {
             cameras: vec![],

@@ -1,0 +1,287 @@
+//! Training end to end on tiny datasets written by the Python packages users make them with
+//! (zarr v2 for diffusion_policy's replay buffer, h5py for robomimic): the loss falls, the EMA
+//! policy reproduces a training window's actions (it memorised them), a stopped run resumes
+//! exactly, and bad datasets give errors naming the file and the key.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use candle_core::{Device, Tensor};
+use mtdp::policy::{ObsBatch, Policy, PredictOptions};
+use mtdp::train::{train, TrainConfig, TrainOptions};
+
+fn python() -> PathBuf {
+    if let Some(p) = std::env::var_os("MTDP_PYTHON") {
+        return p.into();
+    }
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/python")
+}
+
+/// Writes `pusht.zarr` (2 episodes) and `demo.hdf5` (2 demos): obs_t = [sin, cos, t/20, 1],
+/// action_t = 50 * [obs0 + obs1, obs0 - obs1] + 100 (smooth, learnable).
+fn make_data(dir: &Path) {
+    let script = r#"
+import sys, numpy as np, zarr, h5py
+d = sys.argv[1]
+def ep(n, ph):
+    t = np.arange(n)
+    obs = np.stack([np.sin(t / 4 + ph), np.cos(t / 4 + ph), t / 20, np.ones(n)], 1).astype(np.float32)
+    act = (50 * np.stack([obs[:, 0] + obs[:, 1], obs[:, 0] - obs[:, 1]], 1) + 100).astype(np.float32)
+    return obs, act
+eps = [ep(24, 0.0), ep(20, 1.3)]
+obs = np.concatenate([e[0] for e in eps]); act = np.concatenate([e[1] for e in eps])
+root = zarr.open_group(d + '/pusht.zarr', mode='w')
+root.create_dataset('data/state', data=obs, chunks=(8, 4))
+root.create_dataset('data/action', data=act, chunks=(8, 2))
+root.create_dataset('meta/episode_ends', data=np.array([24, 44], dtype=np.int64))
+with h5py.File(d + '/demo.hdf5', 'w') as f:
+    for i, (o, a) in enumerate(eps):
+        g = f.create_group(f'data/demo_{i}')
+        g.create_dataset('obs/robot0_eef_pos', data=o.astype(np.float64))
+        g.create_dataset('actions', data=a.astype(np.float64))
+        g.attrs['num_samples'] = len(a)
+    f['data'].attrs['env_args'] = '{}'
+"#;
+    let out = Command::new(python())
+        .arg("-c")
+        .arg(script)
+        .arg(dir)
+        .output()
+        .unwrap_or_else(|e| {
+            panic!(
+                "cannot run {} ({e}): run `make setup` to create the project venv",
+                python().display()
+            )
+        });
+    assert!(
+        out.status.success(),
+        "{}: run `make setup`\n{}",
+        python().display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+fn config(dir: &Path, format: &str, key: &str, steps_epochs: u64) -> TrainConfig {
+    let (path, fmt) = match format {
+        "zarr" => (dir.join("pusht.zarr"), "replay_zarr"),
+        _ => (dir.join("demo.hdf5"), "robomimic_hdf5"),
+    };
+    let yaml = format!(
+        r#"
+name: tiny_{format}
+seed: 3
+dataset: {{path: "{path}", format: {fmt}, layout: keys, val_ratio: 0.0}}
+policy:
+  horizon: 8
+  n_obs_steps: 2
+  n_action_steps: 4
+  action_dim: 2
+  obs: {{low_dim: [{{name: {key}, dim: 4}}]}}
+  model: {{family: mtdp, variant: m_self_attention, input_dim: 2, output_dim: 2, horizon: 8, n_obs_steps: 2, cond_dim: 4, n_layer: 2, n_head: 2, n_emb: 32, causal_attn: true}}
+  sampler: {{kind: ddim, num_inference_steps: 10}}
+optimizer: {{lr: 3.0e-3, weight_decay: 0.0}}
+lr_schedule: constant
+lr_warmup_steps: 10
+ema: {{power: 0.75, max_value: 0.99}}
+batch_size: 16
+num_epochs: {steps_epochs}
+checkpoint_every_epochs: 1000
+val_every_epochs: 1000
+log_every_steps: 1
+"#,
+        path = path.display()
+    );
+    serde_yaml::from_str(&yaml).unwrap()
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("mtdp-train-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn fit_and_memorise(format: &str, key: &str) {
+    let dir = tmp(format);
+    make_data(&dir);
+    let cfg = config(&dir, format, key, 700);
+    let r = train(
+        &cfg,
+        &TrainOptions {
+            out_dir: Some(dir.join("run")),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    // the loss of the last steps (mean of 20) against the first step
+    let log = std::fs::read_to_string(dir.join("run/train_log.csv")).unwrap();
+    let losses: Vec<f64> = log
+        .lines()
+        .skip(1)
+        .filter_map(|l| l.split(',').nth(2)?.parse().ok())
+        .collect();
+    let tail: f64 = losses[losses.len() - 20..].iter().sum::<f64>() / 20.0;
+    eprintln!(
+        "{format}: {} steps, first loss {:.4}, last-20 mean {tail:.4}",
+        r.steps, losses[0]
+    );
+    assert!(
+        tail < losses[0] / 5.0,
+        "{format}: loss fell only {:.4} -> {tail:.4}",
+        losses[0]
+    );
+    // the EMA policy reproduces a training window: episode 0, steps 4..12 (obs 4, 5)
+    let p = Policy::load(&dir.join("run/latest.safetensors")).unwrap();
+    let obs_at = |t: f32| [(t / 4.0).sin(), (t / 4.0).cos(), t / 20.0, 1.0];
+    let o: Vec<f32> = [4.0, 5.0].iter().flat_map(|&t| obs_at(t)).collect();
+    let mut batch = ObsBatch::default();
+    batch.low_dim.insert(
+        key.into(),
+        Tensor::from_vec(o, (1, 2, 4), &Device::Cpu).unwrap(),
+    );
+    let chunk = p
+        .predict(
+            &batch,
+            &PredictOptions {
+                seed: 1,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+    let pred = chunk
+        .action
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    // executed steps are [To-1, To-1+Ta) of the window starting at obs step 4: t = 5..9
+    let mut worst = 0f32;
+    for (i, t) in (5..9).enumerate() {
+        let ob = obs_at(t as f32);
+        let want = [
+            50.0 * (ob[0] + ob[1]) + 100.0,
+            50.0 * (ob[0] - ob[1]) + 100.0,
+        ];
+        for j in 0..2 {
+            worst = worst.max((pred[2 * i + j] - want[j]).abs());
+        }
+    }
+    // the actions span about 140 units; 10% of that is the tolerance
+    eprintln!("{format}: worst action error {worst:.2} (units; actions span ~140)");
+    assert!(worst < 14.0, "{format}: memorised window off by {worst}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn zarr_training_fits_and_memorises() {
+    fit_and_memorise("zarr", "state");
+}
+
+#[test]
+fn robomimic_training_fits_and_memorises() {
+    fit_and_memorise("hdf5", "robot0_eef_pos");
+}
+
+fn raw_weights(run: &Path) -> std::collections::HashMap<String, Tensor> {
+    candle_core::safetensors::load(run.join("latest.state.safetensors"), &Device::Cpu).unwrap()
+}
+
+#[test]
+fn resume_continues_exactly() {
+    let dir = tmp("resume");
+    make_data(&dir);
+    let cfg = config(&dir, "zarr", "state", 20);
+    let straight = dir.join("straight");
+    train(
+        &cfg,
+        &TrainOptions {
+            out_dir: Some(straight.clone()),
+            max_steps: Some(12),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let split = dir.join("split");
+    let first = train(
+        &cfg,
+        &TrainOptions {
+            out_dir: Some(split.clone()),
+            max_steps: Some(6),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    assert!(first.stopped_early);
+    // a second run into the same folder without --resume is refused
+    let e = train(
+        &cfg,
+        &TrainOptions {
+            out_dir: Some(split.clone()),
+            max_steps: Some(12),
+            ..Default::default()
+        },
+    )
+    .err()
+    .unwrap();
+    assert!(e.to_string().contains("--resume"), "{e}");
+    let second = train(
+        &cfg,
+        &TrainOptions {
+            out_dir: Some(split.clone()),
+            max_steps: Some(12),
+            resume: true,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(second.steps, 12);
+    let (a, b) = (raw_weights(&straight), raw_weights(&split));
+    assert_eq!(a.len(), b.len());
+    let mut worst = 0f32;
+    for (k, ta) in &a {
+        let d = (ta - &b[k])
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        worst = worst.max(d);
+    }
+    assert!(worst <= 1e-6, "resumed weights differ by {worst}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn bad_dataset_errors_name_the_file_and_key() {
+    let dir = tmp("bad");
+    make_data(&dir);
+    let mut cfg = config(&dir, "zarr", "state", 1);
+    cfg.policy.obs.low_dim[0].name = "velocity".into();
+    let e = train(
+        &cfg,
+        &TrainOptions {
+            out_dir: Some(dir.join("r1")),
+            ..Default::default()
+        },
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(e.contains("pusht.zarr") && e.contains("velocity"), "{e}");
+    let mut cfg = config(&dir, "zarr", "state", 1);
+    cfg.dataset.path = dir.join("missing.zarr");
+    let e = train(
+        &cfg,
+        &TrainOptions {
+            out_dir: Some(dir.join("r2")),
+            ..Default::default()
+        },
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(e.contains("missing.zarr"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}
