@@ -40,8 +40,11 @@ test-rust: venv
 	# the node against a Python Cyclone DDS peer (the DDS rmw_cyclonedds uses)
 	MTDP_CYCLONE_PYTHON=$(PY) cargo test --locked -p mtdp_node --test ros_cyclone -- --ignored
 
-test-python: setup
-	$(PY) -m pytest -q sim_bridge_py/tests tests
+# the end-to-end test runs the node binary of the dev profile (dependencies at opt-level 3),
+# so `make test` needs no separate release build
+test-python: venv
+	cargo build --locked --bins
+	MTDP_NODE_BIN=$(CURDIR)/target/debug/mtdp_node $(PY) -m pytest -q sim_bridge_py/tests tests
 
 test: lint test-rust test-python
 

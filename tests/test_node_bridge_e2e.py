@@ -1,4 +1,5 @@
-"""Topic-level end-to-end test: the Rust `mtdp_node` (release build, shipped PushT checkpoint)
+"""Topic-level end-to-end test: the Rust `mtdp_node` (`$MTDP_NODE_BIN`, default the release
+build; the shipped PushT checkpoint)
 and the Python simulator bridge, as two processes talking ROS 2 over real loopback DDS.
 
 Two short PushT episodes: the episode loop must complete, the reset service must answer, and
@@ -19,7 +20,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-NODE = REPO / "target" / "release" / "mtdp_node"
+NODE = Path(os.environ.get("MTDP_NODE_BIN", REPO / "target" / "release" / "mtdp_node"))
 PARAMS = REPO / "config" / "pusht_lowdim_mtdp_i.yaml"
 STEPS = 60
 N_ACTION_STEPS = 8
@@ -32,7 +33,7 @@ def _domain_id() -> int:
 @pytest.fixture()
 def node(tmp_path: Path) -> Iterator[dict[str, str]]:
     if not NODE.exists():
-        pytest.fail(f"{NODE} is missing: run `make setup` (release build) first")
+        pytest.fail(f"{NODE} is missing: run `make setup` (or set MTDP_NODE_BIN)")
     env = dict(os.environ, ROS_DOMAIN_ID=str(_domain_id()), ROS_LOCALHOST_ONLY="1")
     log_path = tmp_path / "node.log"
     with open(log_path, "w") as log:
