@@ -60,7 +60,9 @@ def test_two_pusht_episodes_through_the_node(node: dict[str, str], tmp_path: Pat
         sys.executable, "-m", "sim_bridge_py", "run", "--task", "pusht", "--episodes", "2",
         "--max-steps", str(STEPS), "--out", str(out), "--wait-for-node", "60",
     ]
-    res = subprocess.run(cmd, cwd=REPO, env=node, capture_output=True, text=True, timeout=300)
+    res = subprocess.run(
+        cmd, check=False, cwd=REPO, env=node, capture_output=True, text=True, timeout=300
+    )
     assert res.returncode == 0, res.stdout + res.stderr
     results = json.loads((out / "pusht_node_results.json").read_text())
     episodes = results["episodes"]
