@@ -17,7 +17,6 @@ use mtdp::vision::crop::{
     center_crop, center_crop_to_aspect, fit, random_crop, resample_matrix, resize, ResizeMode,
 };
 use mtdp::vision::group_norm::GroupNorm;
-use mtdp::vision::image::{fit_to_camera, frame_to_tensor, PixelFormat};
 use mtdp::vision::resnet::{feature_map_size, max_pool_3x3_s2};
 use mtdp::vision::spatial_softmax::SpatialSoftmax;
 use mtdp::vision::{ObsEncoder, PoolHead, ResNet18, VisionConfig, VisionNorm};
@@ -486,52 +485,6 @@ fn resize_bilinear_area_and_fit() -> Result<()> {
     assert_eq!(
         fit(&ones, 96, 96, ResizeMode::Area)?.dims(),
         &[1, 3, 96, 96]
-    );
-    Ok(())
-}
-
-#[test]
-fn frames_become_rgb_tensors_at_the_camera_size() -> Result<()> {
-    let dev = Device::Cpu;
-    // 2x3 bgr8 frame with a padded row step of 10 bytes
-    let mut data = vec![0u8; 2 * 10];
-    for y in 0..2 {
-        for x in 0..3 {
-            let p = y * 10 + x * 3;
-            data[p] = 10 * (y * 3 + x) as u8; // B
-            data[p + 1] = 100; // G
-            data[p + 2] = 255; // R
-        }
-    }
-    let t = frame_to_tensor(&data, 2, 3, 10, PixelFormat::from_ros("bgr8")?, &dev)?;
-    assert_eq!(t.dims(), &[1, 3, 2, 3]);
-    let v = t.squeeze(0)?.to_vec3::<f32>()?;
-    assert_eq!(v[0], vec![vec![1.0; 3]; 2]); // R
-    assert_eq!(v[1][1][2], 100.0 / 255.0); // G
-    assert_eq!(v[2][1][2], 50.0 / 255.0); // B of pixel (1, 2)
-    let mono = frame_to_tensor(&[0, 51, 255, 102], 2, 2, 2, PixelFormat::Mono8, &dev)?;
-    let m = mono.squeeze(0)?.to_vec3::<f32>()?;
-    assert_eq!(m[0], m[2]);
-    assert_eq!(m[1][0][1], 0.2);
-    let err = frame_to_tensor(&data[..15], 2, 3, 10, PixelFormat::Bgr8, &dev)
-        .unwrap_err()
-        .to_string();
-    assert!(err.contains("needs 19 bytes"), "{err}");
-    assert!(PixelFormat::from_ros("yuv422").is_err());
-    // a 640x480 camera for a checkpoint trained on 96x96
-    let cam = CameraSpec {
-        name: "image".into(),
-        height: 96,
-        width: 96,
-        crop: Some((84, 84)),
-    };
-    let frame = Tensor::rand(0f32, 1.0, (1, 3, 480, 640), &dev)?;
-    let fitted = fit_to_camera(&frame, &cam, ResizeMode::Area)?;
-    assert_eq!(fitted.dims(), &[1, 3, 96, 96]);
-    let same = Tensor::rand(0f32, 1.0, (2, 3, 96, 96), &dev)?;
-    assert_eq!(
-        fit_to_camera(&same, &cam, ResizeMode::Area)?.dims(),
-        &[2, 3, 96, 96]
     );
     Ok(())
 }

@@ -4,14 +4,13 @@
 //! - [`group_norm`]: GroupNorm (fused kernel at inference).
 //! - [`resnet`]: torchvision ResNet-18 trunk with GroupNorm (torchvision weight names).
 //! - [`spatial_softmax`]: the SpatialSoftmax keypoint head (robomimic / LeRobot).
-//! - [`crop`]: random / center crops and resizing of (N, C, H, W) images.
-//! - [`image`]: 8-bit camera frames (ROS encodings) -> tensors at a camera's configured size.
+//! - [`crop`]: random / center crops and resizing of (N, C, H, W) images (ROS frames are
+//!   converted by `msg_bridge::convert`).
 //! - [`obs_encoder`]: one observation step (cameras + low-dim) -> one feature vector.
 
 pub mod conv;
 pub mod crop;
 pub mod group_norm;
-pub mod image;
 pub mod obs_encoder;
 pub mod resnet;
 pub mod spatial_softmax;
