@@ -30,7 +30,7 @@ release:
 demo: setup
 	bash scripts/demo.sh --task $(TASK) --model $(MODEL) --episodes $(EPISODES) --out $(DEMO_OUT)
 
-lint:
+lint: venv
 	cargo fmt --all -- --check
 	cargo clippy --locked --workspace --all-targets -- -D warnings
 	$(PY) -m ruff check sim_bridge_py tests
