@@ -8,7 +8,8 @@
 //! samples_per_s,elapsed_s`), `loss.png`, `latest.safetensors` (the shipped weights: EMA unless
 //! `use_ema: false`), `best.safetensors` (lowest validation loss), `epoch_NNNN.safetensors`
 //! every `checkpoint_every_epochs`, `latest.state.safetensors` (raw weights, EMA, optimizer
-//! moments: what `--resume` reads) and `config.yaml` (the config used).
+//! moments: what `--resume` reads) and `config.yaml` (the config used). With `MTDP_PROFILE`
+//! set, every step prints its forward / backward / optimizer times to stderr.
 
 use std::collections::BTreeMap;
 use std::io::Write;
