@@ -41,6 +41,9 @@ struct MudpBlock {
     cond_obs_emb: Linear,
     step_dim: usize,
     channels: usize,
+    /// The position code of the last sequence length seen (the length is fixed per stage, so
+    /// it is computed once instead of at every denoising step).
+    pe_cache: parking_lot::Mutex<Option<(usize, Tensor)>>,
 }
 
 impl MudpBlock {
@@ -72,6 +75,7 @@ impl MudpBlock {
             cond_obs_emb: Linear::with_init(obs_dim.max(1), c, DP_INIT, vb.pp("cond_obs_emb"))?,
             step_dim,
             channels: c,
+            pe_cache: parking_lot::Mutex::new(None),
         })
     }
 }
@@ -100,7 +104,17 @@ impl StageBlock for MudpBlock {
     ) -> Result<Tensor> {
         let (b, c, t) = x.dims3()?;
         debug_assert_eq!(c, self.channels);
-        let pe = position_code(t, c, x.device())?;
+        let pe = {
+            let mut cache = self.pe_cache.lock();
+            match &*cache {
+                Some((len, pe)) if *len == t => pe.clone(),
+                _ => {
+                    let pe = position_code(t, c, x.device())?;
+                    *cache = Some((t, pe.clone()));
+                    pe
+                }
+            }
+        };
         let tokens = x.transpose(1, 2)?.broadcast_add(&pe)?;
         let time_tok = self
             .cond_time_emb
