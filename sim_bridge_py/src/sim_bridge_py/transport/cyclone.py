@@ -264,8 +264,15 @@ class _CycloneTriggerClient(TriggerClient):
         self._reader.take(N=64)  # drop stale replies
         self._seq += 1
         seq = self._seq
-        self._writer.write(msgs.TriggerRequestWire(client_guid=self._guid, sequence_number=seq))
+        request = msgs.TriggerRequestWire(client_guid=self._guid, sequence_number=seq)
+        # Matching seen from this side does not mean the server has matched our reply reader
+        # yet (discovery is asymmetric, durability volatile): a request answered before then is
+        # lost, so resend the same request (same sequence number) until the reply arrives.
+        next_send = 0.0
         while time.monotonic() < deadline:
+            if time.monotonic() >= next_send:
+                self._writer.write(request)
+                next_send = time.monotonic() + _RESEND_S
             for s in self._reader.take(N=16):
                 if not isinstance(s, msgs.TriggerResponseWire):
                     continue
@@ -273,6 +280,10 @@ class _CycloneTriggerClient(TriggerClient):
                     return TriggerResult(success=bool(s.success), message=str(s.message))
             time.sleep(0.005)
         return None
+
+
+_RESEND_S = 0.5
+"""Seconds between resends of an unanswered service request."""
 
 
 class _CycloneTriggerServer(TriggerServer):
