@@ -23,6 +23,8 @@ pub struct BenchReport {
     pub steps: usize,
     pub runs: usize,
     pub threads: usize,
+    /// Whether the batch-1 fast path ran (false: the candle modules; `MTDP_FAST=0`).
+    pub fast_path: bool,
     pub forward_ms_median: f64,
     pub forward_ms_p90: f64,
     pub chunk_ms_median: f64,
@@ -181,12 +183,27 @@ pub fn run(
     let x = randn(&mut rng, &[1, cfg.horizon, cfg.action_dim], &dev)?;
     let t = Tensor::new(&[50f32], &dev)?;
     let mut fwd = vec![];
-    for i in 0..(runs + warmup) {
-        let s = Instant::now();
-        let y = policy.model().forward(&x, &t, Some(&cond))?;
-        let _ = y.sum_all()?.to_scalar::<f32>()?;
-        if i >= warmup {
-            fwd.push(ms(s));
+    let fast = policy.fast_model();
+    if let Some(fast) = fast {
+        let cond_v = cond.flatten_all()?.to_vec1::<f32>()?;
+        let x_v = x.flatten_all()?.to_vec1::<f32>()?;
+        let mut out = vec![0f32; x_v.len()];
+        let mut session = fast.session(Some(&cond_v))?;
+        for i in 0..(runs + warmup) {
+            let s = Instant::now();
+            session.forward(&x_v, 50.0, &mut out)?;
+            if i >= warmup {
+                fwd.push(ms(s));
+            }
+        }
+    } else {
+        for i in 0..(runs + warmup) {
+            let s = Instant::now();
+            let y = policy.model().forward(&x, &t, Some(&cond))?;
+            let _ = y.sum_all()?.to_scalar::<f32>()?;
+            if i >= warmup {
+                fwd.push(ms(s));
+            }
         }
     }
     let opts = PredictOptions {
@@ -214,7 +231,8 @@ pub fn run(
         sampler: format!("{:?}", spec.kind).to_lowercase(),
         steps: spec.num_inference_steps,
         runs,
-        threads: candle_core::utils::get_num_threads(),
+        threads: fast.map_or_else(candle_core::utils::get_num_threads, |f| f.threads()),
+        fast_path: fast.is_some(),
         forward_ms_median: fwd_med,
         forward_ms_p90: percentile(&mut fwd, 0.9),
         chunk_ms_median: percentile(&mut chunk, 0.5),

@@ -6,6 +6,7 @@
 //! - [`nn`]: layers shared by the networks (attention with PyTorch weight names,
 //!   transformer layers, adaLN-Zero modulation, 1-D conv blocks).
 //! - [`model`]: the noise-prediction networks (DP-Transformer, DP-UNet, MTDP, DP-DiT, MUDP).
+//! - [`fast`]: the batch-1 inference path of the transformer family (plain f32 kernels).
 //! - [`vision`]: the image encoder (ResNet-18, GroupNorm option, pooling heads, crops).
 //! - [`dataset`]: training datasets (replay-buffer zarr, robomimic HDF5) and sequence sampling.
 //! - [`normalizer`]: diffusion_policy's LinearNormalizer.
@@ -19,6 +20,7 @@ pub mod config;
 pub mod dataset;
 pub mod diffusion;
 pub mod error;
+pub mod fast;
 pub mod import_dp;
 pub mod model;
 pub mod nn;

@@ -17,6 +17,7 @@ use rand_distr::StandardNormal;
 use crate::checkpoint::{seeded_var_builder, strict_var_builder, Checkpoint, StrictWeights};
 use crate::config::PolicyConfig;
 use crate::diffusion::{make_sampler, NoiseSchedule, PredictionType, SamplerSpec};
+use crate::fast::FastModel;
 use crate::model::NoiseModel;
 use crate::normalizer::LinearNormalizer;
 use crate::vision::obs_encoder::ObsEncoder;
@@ -60,6 +61,8 @@ pub struct Policy {
     normalizer: LinearNormalizer,
     schedule: NoiseSchedule,
     device: Device,
+    /// The batch-1 fast copy of the network ([`crate::fast`]); set on inference policies.
+    fast: Option<Box<dyn FastModel>>,
 }
 
 /// Standard-normal tensor of `shape` drawn from `rng` (reproducible for a seed).
@@ -110,6 +113,7 @@ impl Policy {
             normalizer,
             schedule,
             device,
+            fast: None,
         })
     }
 
@@ -136,10 +140,11 @@ impl Policy {
         device: &Device,
     ) -> Result<Self> {
         let weights = StrictWeights::new(tensors.into_iter().collect());
-        let policy = Self::new(cfg, strict_var_builder(&weights, device), normalizer)?;
+        let mut policy = Self::new(cfg, strict_var_builder(&weights, device), normalizer)?;
         weights
             .finish(&["model.", "obs_encoder."])
             .map_err(Error::config)?;
+        policy.enable_fast_path(None)?;
         Ok(policy)
     }
 
@@ -177,12 +182,37 @@ impl Policy {
             .map_err(|e| Error::checkpoint(path, e.to_string()))?;
         let weights = StrictWeights::new(ck.tensors);
         let vb = strict_var_builder(&weights, &device);
-        let policy = Self::new(ck.config, vb, normalizer)
+        let mut policy = Self::new(ck.config, vb, normalizer)
             .map_err(|e| Error::checkpoint(path, e.to_string()))?;
         weights
             .finish(&["model.", "obs_encoder."])
             .map_err(|m| Error::checkpoint(path, m))?;
+        policy.enable_fast_path(None)?;
         Ok(policy)
+    }
+
+    /// Copies the network into the batch-1 fast path ([`crate::fast`]) used by
+    /// [`Self::sample_actions`] at batch 1, split across `threads` (default:
+    /// [`crate::fast::default_threads`]). Returns whether the family has one; does nothing when `MTDP_FAST=0`. Only for
+    /// policies whose weights no longer change: a trainable policy keeps the candle path.
+    pub fn enable_fast_path(&mut self, threads: Option<usize>) -> Result<bool> {
+        if !crate::fast::enabled() {
+            self.fast = None;
+            return Ok(false);
+        }
+        let threads = threads.unwrap_or_else(crate::fast::default_threads);
+        self.fast = self.model.fast(threads.max(1))?;
+        Ok(self.fast.is_some())
+    }
+
+    /// Drops the fast copy: every forward goes through the candle modules.
+    pub fn disable_fast_path(&mut self) {
+        self.fast = None;
+    }
+
+    /// The fast copy of the network, when enabled.
+    pub fn fast_model(&self) -> Option<&dyn FastModel> {
+        self.fast.as_deref()
     }
 
     pub fn config(&self) -> &PolicyConfig {
@@ -317,6 +347,23 @@ impl Policy {
             None => randn(&mut rng, &[b, h, da], &self.device)?,
         };
         let steps: Vec<usize> = sampler.timesteps().to_vec();
+        if let (Some(fast), 1) = (&self.fast, b) {
+            let cond_v = cond.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+            let mut session = fast.session(Some(&cond_v))?;
+            let mut out = vec![0f32; h * da];
+            for (i, &t) in steps.iter().enumerate() {
+                let xv = x.flatten_all()?.to_vec1::<f32>()?;
+                session.forward(&xv, t as f32, &mut out)?;
+                let out_t = Tensor::from_slice(&out, (1, h, da), &self.device)?;
+                let noise = if sampler.needs_noise(i) {
+                    Some(randn(&mut rng, &[b, h, da], &self.device)?)
+                } else {
+                    None
+                };
+                x = sampler.step(&out_t, i, &x, noise.as_ref())?;
+            }
+            return self.finish_chunk(&x);
+        }
         for (i, &t) in steps.iter().enumerate() {
             let tt = Tensor::full(t as f32, b, &self.device)?;
             let out = self.model.forward(&x, &tt, Some(cond))?;
@@ -327,7 +374,12 @@ impl Policy {
             };
             x = sampler.step(&out, i, &x, noise.as_ref())?;
         }
-        let action_pred = self.normalizer.get("action")?.unnormalize(&x)?;
+        self.finish_chunk(&x)
+    }
+
+    /// Un-normalizes a final sample into the chunk.
+    fn finish_chunk(&self, x: &Tensor) -> Result<ActionChunk> {
+        let action_pred = self.normalizer.get("action")?.unnormalize(x)?;
         let action = action_pred.narrow(1, self.cfg.action_start(), self.cfg.n_action_steps)?;
         Ok(ActionChunk {
             action,

@@ -29,14 +29,14 @@ pub struct Config {
 /// DP-DiT: `c = t_embedder(t) + cond_emb(flatten(obs))`; DiT blocks (adaLN-Zero self-attention
 /// + FFN) over the action tokens; DiT's final layer with a zero-initialised head.
 pub struct DpDit {
-    input_emb: Linear,
-    pos_emb: Tensor,
-    time_freq: SinusoidalPosEmb,
-    t_mlp0: Linear,
-    t_mlp2: Linear,
-    cond_emb: Option<Linear>,
-    blocks: Vec<ModulatedBlock>,
-    final_layer: ModulatedHead,
+    pub(crate) input_emb: Linear,
+    pub(crate) pos_emb: Tensor,
+    pub(crate) time_freq: SinusoidalPosEmb,
+    pub(crate) t_mlp0: Linear,
+    pub(crate) t_mlp2: Linear,
+    pub(crate) cond_emb: Option<Linear>,
+    pub(crate) blocks: Vec<ModulatedBlock>,
+    pub(crate) final_layer: ModulatedHead,
     p_drop_emb: f64,
 }
 
@@ -109,5 +109,11 @@ impl super::NoiseModel for DpDit {
             x = blk.forward_t(&x, None, &c, None, None, train)?;
         }
         self.final_layer.forward_t(&x, &c, train)
+    }
+
+    fn fast(&self, threads: usize) -> Result<Option<Box<dyn crate::fast::FastModel>>> {
+        Ok(Some(Box::new(crate::fast::transformer::FastDit::from(
+            self, threads,
+        )?)))
     }
 }

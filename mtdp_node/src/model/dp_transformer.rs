@@ -172,13 +172,13 @@ enum Body {
 
 /// diffusion_policy's `TransformerForDiffusion`.
 pub struct TransformerForDiffusion {
-    input_emb: Linear,
-    pos_emb: Tensor,
+    pub(crate) input_emb: Linear,
+    pub(crate) pos_emb: Tensor,
     body: Body,
     time_emb: SinusoidalPosEmb,
-    mask: Option<Tensor>,
-    ln_f: LayerNorm,
-    head: Linear,
+    pub(crate) mask: Option<Tensor>,
+    pub(crate) ln_f: LayerNorm,
+    pub(crate) head: Linear,
     p_drop_emb: f64,
 }
 
@@ -262,7 +262,28 @@ impl TransformerForDiffusion {
     }
 }
 
+impl TransformerForDiffusion {
+    /// The condition path, decoder layers and memory mask (None for the encoder-only form).
+    pub(crate) fn encoder_decoder(&self) -> Option<(&CondPath, &[DecoderLayer], Option<&Tensor>)> {
+        match &self.body {
+            Body::EncoderOnly { .. } => None,
+            Body::EncoderDecoder {
+                cond,
+                decoder,
+                memory_mask,
+            } => Some((cond, decoder, memory_mask.as_ref())),
+        }
+    }
+}
+
 impl super::NoiseModel for TransformerForDiffusion {
+    fn fast(&self, threads: usize) -> Result<Option<Box<dyn crate::fast::FastModel>>> {
+        Ok(
+            crate::fast::transformer::FastDpTransformer::from(self, threads)?
+                .map(|m| Box::new(m) as Box<dyn crate::fast::FastModel>),
+        )
+    }
+
     fn forward_t(
         &self,
         sample: &Tensor,

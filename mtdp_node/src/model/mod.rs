@@ -40,6 +40,12 @@ pub trait NoiseModel: Send + Sync {
         train: bool,
     ) -> Result<Tensor>;
 
+    /// A copy of the network for fast batch-1 inference ([`crate::fast`]), split across
+    /// `threads`; `None` where the family has none (the UNets run through candle).
+    fn fast(&self, _threads: usize) -> Result<Option<Box<dyn crate::fast::FastModel>>> {
+        Ok(None)
+    }
+
     /// Inference forward (no dropout).
     fn forward(&self, sample: &Tensor, timestep: &Tensor, cond: Option<&Tensor>) -> Result<Tensor> {
         self.forward_t(sample, timestep, cond, false)

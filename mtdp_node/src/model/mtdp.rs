@@ -83,9 +83,9 @@ pub struct Config {
 /// Names: `final_layer.adaLN_modulation.1`, `head`.
 #[derive(Clone, Debug)]
 pub(crate) struct ModulatedHead {
-    ada: AdaLnZero,
+    pub(crate) ada: AdaLnZero,
     norm: LayerNorm,
-    head: Linear,
+    pub(crate) head: Linear,
 }
 
 impl ModulatedHead {
@@ -119,15 +119,15 @@ impl ModulatedHead {
 /// The modulation vector is `cond_proj(flatten(encoder output))`: one Linear over the
 /// concatenated condition tokens `[time, obs_1..obs_To]` (see docs/architecture.md).
 pub struct Mtdp {
-    input_emb: Linear,
-    pos_emb: Tensor,
-    cond: CondPath,
-    cond_proj: Linear,
-    blocks: Vec<ModulatedBlock>,
-    final_layer: ModulatedHead,
-    mask: Option<Tensor>,
-    memory_mask: Option<Tensor>,
-    t_cond: usize,
+    pub(crate) input_emb: Linear,
+    pub(crate) pos_emb: Tensor,
+    pub(crate) cond: CondPath,
+    pub(crate) cond_proj: Linear,
+    pub(crate) blocks: Vec<ModulatedBlock>,
+    pub(crate) final_layer: ModulatedHead,
+    pub(crate) mask: Option<Tensor>,
+    pub(crate) memory_mask: Option<Tensor>,
+    pub(crate) t_cond: usize,
     p_drop_emb: f64,
 }
 
@@ -233,5 +233,11 @@ impl super::NoiseModel for Mtdp {
             )?;
         }
         self.final_layer.forward_t(&x, &c, train)
+    }
+
+    fn fast(&self, threads: usize) -> Result<Option<Box<dyn crate::fast::FastModel>>> {
+        Ok(Some(Box::new(crate::fast::transformer::FastMtdp::from(
+            self, threads,
+        )?)))
     }
 }

@@ -9,15 +9,15 @@ use crate::Result;
 
 #[derive(Clone, Debug)]
 pub struct MultiheadAttention {
-    w_q: Tensor,
-    w_kv: Tensor,
-    w_qkv: Tensor,
-    b_q: Tensor,
-    b_kv: Tensor,
-    b_qkv: Tensor,
-    out_proj: Linear,
-    n_head: usize,
-    embed_dim: usize,
+    pub(crate) w_q: Tensor,
+    pub(crate) w_kv: Tensor,
+    pub(crate) w_qkv: Tensor,
+    pub(crate) b_q: Tensor,
+    pub(crate) b_kv: Tensor,
+    pub(crate) b_qkv: Tensor,
+    pub(crate) out_proj: Linear,
+    pub(crate) n_head: usize,
+    pub(crate) embed_dim: usize,
     p_drop: f64,
 }
 

@@ -7,7 +7,7 @@ use crate::Result;
 /// `[sin(t * f_i), cos(t * f_i)]` with `f_i = exp(-ln(10000) * i / (half - 1))`, `half = dim / 2`.
 #[derive(Clone, Debug)]
 pub struct SinusoidalPosEmb {
-    freqs: Tensor,
+    pub(crate) freqs: Tensor,
     dim: usize,
 }
 

@@ -32,7 +32,7 @@ pub fn gated(h: &Tensor, gate: &Tensor) -> Result<Tensor> {
 /// `SiLU -> Linear(c_dim, k * n)`, zero-initialised, named `adaLN_modulation.1` as in DiT.
 #[derive(Clone, Debug)]
 pub struct AdaLnZero {
-    linear: Linear,
+    pub(crate) linear: Linear,
     chunks: usize,
 }
 
@@ -58,14 +58,14 @@ impl AdaLnZero {
 /// as DiT); plain sublayers use DP's affine LayerNorm.
 #[derive(Clone, Debug)]
 pub struct ModulatedBlock {
-    variant: Variant,
-    self_attn: Option<MultiheadAttention>,
-    cross_attn: Option<MultiheadAttention>,
-    ff: FeedForward,
-    norm1: LayerNorm,
-    norm2: LayerNorm,
-    norm3: LayerNorm,
-    ada: AdaLnZero,
+    pub(crate) variant: Variant,
+    pub(crate) self_attn: Option<MultiheadAttention>,
+    pub(crate) cross_attn: Option<MultiheadAttention>,
+    pub(crate) ff: FeedForward,
+    pub(crate) norm1: LayerNorm,
+    pub(crate) norm2: LayerNorm,
+    pub(crate) norm3: LayerNorm,
+    pub(crate) ada: AdaLnZero,
     p_drop: f64,
 }
 

@@ -35,10 +35,10 @@ impl FeedForward {
 /// `nn.TransformerEncoderLayer(norm_first=True, activation="gelu", batch_first=True)`.
 #[derive(Clone, Debug)]
 pub struct EncoderLayer {
-    self_attn: MultiheadAttention,
-    ff: FeedForward,
-    norm1: LayerNorm,
-    norm2: LayerNorm,
+    pub(crate) self_attn: MultiheadAttention,
+    pub(crate) ff: FeedForward,
+    pub(crate) norm1: LayerNorm,
+    pub(crate) norm2: LayerNorm,
     p_drop: f64,
 }
 
@@ -68,7 +68,7 @@ impl EncoderLayer {
 /// A stack of encoder layers (`nn.TransformerEncoder`, no final norm): names `layers.{i}.*`.
 #[derive(Clone, Debug)]
 pub struct Encoder {
-    layers: Vec<EncoderLayer>,
+    pub(crate) layers: Vec<EncoderLayer>,
 }
 
 impl Encoder {
@@ -97,12 +97,12 @@ impl Encoder {
 /// `nn.TransformerDecoderLayer(norm_first=True, activation="gelu", batch_first=True)`.
 #[derive(Clone, Debug)]
 pub struct DecoderLayer {
-    self_attn: MultiheadAttention,
-    multihead_attn: MultiheadAttention,
-    ff: FeedForward,
-    norm1: LayerNorm,
-    norm2: LayerNorm,
-    norm3: LayerNorm,
+    pub(crate) self_attn: MultiheadAttention,
+    pub(crate) multihead_attn: MultiheadAttention,
+    pub(crate) ff: FeedForward,
+    pub(crate) norm1: LayerNorm,
+    pub(crate) norm2: LayerNorm,
+    pub(crate) norm3: LayerNorm,
     p_drop: f64,
 }
 

@@ -1,0 +1,612 @@
+//! Fast batch-1 forwards of the transformer family: DP-Transformer, MTDP (all four variants)
+//! and DP-DiT.
+//!
+//! What does not depend on the timestep is computed once per chunk, when the session starts:
+//! the observation tokens of the condition path (with the per-token MLP encoder), their keys
+//! and values in every cross-attention, the observation part of DP-DiT's condition vector.
+//! Each step then recomputes only the time token and the action tokens, in preallocated
+//! buffers.
+
+use super::kernels;
+use super::layers::{
+    values, FDecoderLayer, FEncoderLayer, FLayerNorm, FLinear, FModBlock, MemoryKv, Scratch,
+};
+use super::pool::Pool;
+use super::{FastModel, FastSession};
+use crate::model::dp_dit::DpDit;
+use crate::model::dp_transformer::{CondEncoder, CondPath, TransformerForDiffusion};
+use crate::model::mtdp::Mtdp;
+use crate::{Error, Result};
+
+/// The sinusoidal time embedding: `[sin(t f), cos(t f)]`.
+fn time_embedding(freqs: &[f32], t: f32, out: &mut [f32]) {
+    let half = freqs.len();
+    for (i, f) in freqs.iter().enumerate() {
+        let a = t * f;
+        out[i] = a.sin();
+        out[half + i] = a.cos();
+    }
+}
+
+enum FCondEncoder {
+    Mlp(FLinear, FLinear),
+    Transformer(Vec<FEncoderLayer>),
+}
+
+/// The condition path `[time, obs tokens] + cond_pos_emb -> encoder`.
+struct FCondPath {
+    freqs: Vec<f32>,
+    obs_emb: Option<FLinear>,
+    pos: Vec<f32>,
+    encoder: FCondEncoder,
+    n: usize,
+    /// Condition tokens (1 + To, or 1 without observations).
+    rows: usize,
+    cond_dim: usize,
+}
+
+impl FCondPath {
+    fn from(c: &CondPath, n: usize, rows: usize, cond_dim: usize) -> Result<Self> {
+        Ok(Self {
+            freqs: values(&c.time_emb.freqs)?,
+            obs_emb: c.cond_obs_emb.as_ref().map(FLinear::from).transpose()?,
+            pos: values(&c.cond_pos_emb)?,
+            encoder: match &c.encoder {
+                CondEncoder::Mlp(a, b) => FCondEncoder::Mlp(FLinear::from(a)?, FLinear::from(b)?),
+                CondEncoder::Transformer(e) => FCondEncoder::Transformer(
+                    e.layers
+                        .iter()
+                        .map(|l| FEncoderLayer::from(l, n))
+                        .collect::<Result<_>>()?,
+                ),
+            },
+            n,
+            rows,
+            cond_dim,
+        })
+    }
+
+    /// Whether the memory rows of the observations are the same at every step.
+    fn obs_rows_constant(&self) -> bool {
+        matches!(self.encoder, FCondEncoder::Mlp(..))
+    }
+
+    /// The token embeddings before the encoder: (rows, n) into `tokens`; `t` fills row 0.
+    fn tokens(&self, pool: &Pool, cond: Option<&[f32]>, t: f32, tokens: &mut [f32]) -> Result<()> {
+        let n = self.n;
+        time_embedding(&self.freqs, t, &mut tokens[..n]);
+        if let Some(emb) = &self.obs_emb {
+            let c = cond.ok_or_else(|| {
+                Error::input("this model is conditioned on observations: cond is required")
+            })?;
+            let to = self.rows - 1;
+            if c.len() != to * self.cond_dim {
+                return Err(Error::input(format!(
+                    "cond has {} values, expected {to} x {}",
+                    c.len(),
+                    self.cond_dim
+                )));
+            }
+            emb.forward(pool, c, to, &mut tokens[n..self.rows * n]);
+        }
+        for (v, p) in tokens[..self.rows * n].iter_mut().zip(&self.pos) {
+            *v += p;
+        }
+        Ok(())
+    }
+
+    /// Runs the encoder over `rows` rows of `x` in place (first `first` rows only for the MLP).
+    fn encode(&self, pool: &Pool, x: &mut [f32], first: usize, s: &mut Scratch) {
+        let n = self.n;
+        match &self.encoder {
+            FCondEncoder::Mlp(a, b) => {
+                let h = &mut s.hidden[..first * a.n_out];
+                a.forward(pool, &x[..first * n], first, h);
+                kernels::mish(h);
+                b.forward(pool, h, first, &mut s.out[..first * n]);
+                x[..first * n].copy_from_slice(&s.out[..first * n]);
+            }
+            FCondEncoder::Transformer(layers) => {
+                for l in layers {
+                    l.forward(pool, x, self.rows, n, s);
+                }
+            }
+        }
+    }
+}
+
+/// Memory (condition tokens after the encoder) of one chunk, updated per step.
+struct CondState {
+    tokens: Vec<f32>,
+    memory: Vec<f32>,
+}
+
+impl CondState {
+    fn start(path: &FCondPath, pool: &Pool, cond: Option<&[f32]>, s: &mut Scratch) -> Result<Self> {
+        let mut tokens = vec![0.0; path.rows * path.n];
+        path.tokens(pool, cond, 0.0, &mut tokens)?;
+        let mut memory = tokens.clone();
+        if path.obs_rows_constant() {
+            path.encode(pool, &mut memory, path.rows, s);
+        }
+        Ok(Self { tokens, memory })
+    }
+
+    /// Updates the memory for timestep `t`. Returns true when every row changed (a transformer
+    /// condition encoder), false when only the time row did.
+    fn step(&mut self, path: &FCondPath, pool: &Pool, t: f32, s: &mut Scratch) -> bool {
+        let n = path.n;
+        time_embedding(&path.freqs, t, &mut self.tokens[..n]);
+        for (v, p) in self.tokens[..n].iter_mut().zip(&path.pos) {
+            *v += p;
+        }
+        if path.obs_rows_constant() {
+            self.memory[..n].copy_from_slice(&self.tokens[..n]);
+            path.encode(pool, &mut self.memory, 1, s);
+            false
+        } else {
+            self.memory.copy_from_slice(&self.tokens);
+            path.encode(pool, &mut self.memory, path.rows, s);
+            true
+        }
+    }
+}
+
+/// Refreshes cross-attention keys/values: row 0 only, or all rows.
+fn refresh_kv(
+    ca: &super::layers::FMha,
+    pool: &Pool,
+    memory: &[f32],
+    n: usize,
+    all: bool,
+    kv: &mut MemoryKv,
+) {
+    let rows = if all { kv.rows } else { 1 };
+    ca.fill_kv(pool, &memory[..rows * n], rows, &mut kv.kv);
+}
+
+struct Common {
+    input_emb: FLinear,
+    pos: Vec<f32>,
+    mask: Option<Vec<f32>>,
+    mem_mask: Option<Vec<f32>>,
+    horizon: usize,
+    n: usize,
+    out_dim: usize,
+}
+
+impl Common {
+    fn embed(&self, pool: &Pool, x_in: &[f32], x: &mut [f32]) -> Result<()> {
+        let need = self.horizon * self.input_emb.n_in;
+        if x_in.len() != need {
+            return Err(Error::input(format!(
+                "sample has {} values, expected {} x {}",
+                x_in.len(),
+                self.horizon,
+                self.input_emb.n_in
+            )));
+        }
+        self.input_emb.forward(pool, x_in, self.horizon, x);
+        for (v, p) in x.iter_mut().zip(&self.pos) {
+            *v += p;
+        }
+        Ok(())
+    }
+}
+
+fn opt_values(t: Option<&candle_core::Tensor>) -> Result<Option<Vec<f32>>> {
+    t.map(values).transpose()
+}
+
+/// Fast DP-Transformer (encoder-decoder form).
+pub struct FastDpTransformer {
+    common: Common,
+    cond: FCondPath,
+    layers: Vec<FDecoderLayer>,
+    ln_f: FLayerNorm,
+    head: FLinear,
+    pool: Pool,
+}
+
+impl FastDpTransformer {
+    /// `None` for the encoder-only form (time not a condition), which keeps the candle path.
+    pub fn from(m: &TransformerForDiffusion, threads: usize) -> Result<Option<Self>> {
+        let Some((cond, decoder, mem_mask)) = m.encoder_decoder() else {
+            return Ok(None);
+        };
+        let (h, n) = (m.pos_emb.dim(1)?, m.pos_emb.dim(2)?);
+        let rows = cond.cond_pos_emb.dim(1)?;
+        let cond_dim = match &cond.cond_obs_emb {
+            Some(l) => l.weight.dim(1)?,
+            None => 0,
+        };
+        Ok(Some(Self {
+            common: Common {
+                input_emb: FLinear::from(&m.input_emb)?,
+                pos: values(&m.pos_emb)?,
+                mask: opt_values(m.mask.as_ref())?,
+                mem_mask: opt_values(mem_mask)?,
+                horizon: h,
+                n,
+                out_dim: m.head.weight.dim(0)?,
+            },
+            cond: FCondPath::from(cond, n, rows, cond_dim)?,
+            layers: decoder
+                .iter()
+                .map(|l| FDecoderLayer::from(l, n))
+                .collect::<Result<_>>()?,
+            ln_f: FLayerNorm::from(&m.ln_f, n)?,
+            head: FLinear::from(&m.head)?,
+            pool: Pool::new(threads),
+        }))
+    }
+}
+
+fn scratch_for(common: &Common, rows: usize, hidden: usize) -> Scratch {
+    let r = common.horizon.max(rows);
+    Scratch::new(
+        r,
+        common.n,
+        hidden.max(4 * common.n),
+        common.horizon.max(rows),
+    )
+}
+
+struct DpTransformerSession<'a> {
+    m: &'a FastDpTransformer,
+    cond: CondState,
+    kv: Vec<MemoryKv>,
+    x: Vec<f32>,
+    s: Scratch,
+}
+
+impl FastModel for FastDpTransformer {
+    fn session<'a>(&'a self, cond: Option<&[f32]>) -> Result<Box<dyn FastSession + 'a>> {
+        let c = &self.common;
+        let mut s = scratch_for(c, self.cond.rows, 4 * c.n);
+        let state = CondState::start(&self.cond, &self.pool, cond, &mut s)?;
+        let kv = self
+            .layers
+            .iter()
+            .map(|l| {
+                l.cross()
+                    .memory_kv(&self.pool, &state.memory, self.cond.rows)
+            })
+            .collect();
+        Ok(Box::new(DpTransformerSession {
+            m: self,
+            cond: state,
+            kv,
+            x: vec![0.0; c.horizon * c.n],
+            s,
+        }))
+    }
+
+    fn threads(&self) -> usize {
+        self.pool.threads()
+    }
+}
+
+impl FastSession for DpTransformerSession<'_> {
+    fn forward(&mut self, sample: &[f32], t: f32, out: &mut [f32]) -> Result<()> {
+        let m = self.m;
+        let (c, pool) = (&m.common, &m.pool);
+        let all = self.cond.step(&m.cond, pool, t, &mut self.s);
+        for (l, kv) in m.layers.iter().zip(self.kv.iter_mut()) {
+            refresh_kv(l.cross(), pool, &self.cond.memory, c.n, all, kv);
+        }
+        c.embed(pool, sample, &mut self.x)?;
+        for (l, kv) in m.layers.iter().zip(&self.kv) {
+            l.forward(
+                pool,
+                &mut self.x,
+                c.horizon,
+                c.n,
+                kv,
+                c.mask.as_deref(),
+                c.mem_mask.as_deref(),
+                &mut self.s,
+            );
+        }
+        m.ln_f.forward(&self.x, &mut self.s.norm);
+        check_out(out, c)?;
+        m.head.forward(pool, &self.s.norm, c.horizon, out);
+        Ok(())
+    }
+}
+
+fn check_out(out: &[f32], c: &Common) -> Result<()> {
+    if out.len() != c.horizon * c.out_dim {
+        return Err(Error::input(format!(
+            "output buffer has {} values, expected {} x {}",
+            out.len(),
+            c.horizon,
+            c.out_dim
+        )));
+    }
+    Ok(())
+}
+
+/// DiT's final layer: modulated LayerNorm and the head.
+struct FFinal {
+    ada: FLinear,
+    head: FLinear,
+}
+
+impl FFinal {
+    #[allow(clippy::too_many_arguments)]
+    fn forward(
+        &self,
+        pool: &Pool,
+        x: &[f32],
+        c: &Common,
+        silu_c: &[f32],
+        mods: &mut [f32],
+        s: &mut Scratch,
+        out: &mut [f32],
+    ) -> Result<()> {
+        let n = c.n;
+        self.ada.forward(pool, silu_c, 1, &mut mods[..2 * n]);
+        kernels::layer_norm(x, n, None, None, 1e-6, &mut s.norm);
+        kernels::modulate(&mut s.norm[..c.horizon * n], n, &mods[..n], &mods[n..2 * n]);
+        check_out(out, c)?;
+        self.head.forward(pool, &s.norm, c.horizon, out);
+        Ok(())
+    }
+}
+
+/// Fast MTDP (every variant).
+pub struct FastMtdp {
+    common: Common,
+    cond: FCondPath,
+    cond_proj: FLinear,
+    blocks: Vec<FModBlock>,
+    fin: FFinal,
+    pool: Pool,
+}
+
+impl FastMtdp {
+    pub fn from(m: &Mtdp, threads: usize) -> Result<Self> {
+        let (h, n) = (m.pos_emb.dim(1)?, m.pos_emb.dim(2)?);
+        let cond_dim = match &m.cond.cond_obs_emb {
+            Some(l) => l.weight.dim(1)?,
+            None => 0,
+        };
+        Ok(Self {
+            common: Common {
+                input_emb: FLinear::from(&m.input_emb)?,
+                pos: values(&m.pos_emb)?,
+                mask: opt_values(m.mask.as_ref())?,
+                mem_mask: opt_values(m.memory_mask.as_ref())?,
+                horizon: h,
+                n,
+                out_dim: m.final_layer.head.weight.dim(0)?,
+            },
+            cond: FCondPath::from(&m.cond, n, m.t_cond, cond_dim)?,
+            cond_proj: FLinear::from(&m.cond_proj)?,
+            blocks: m
+                .blocks
+                .iter()
+                .map(|b| FModBlock::from(b, n))
+                .collect::<Result<_>>()?,
+            fin: FFinal {
+                ada: FLinear::from(&m.final_layer.ada.linear)?,
+                head: FLinear::from(&m.final_layer.head)?,
+            },
+            pool: Pool::new(threads),
+        })
+    }
+}
+
+struct MtdpSession<'a> {
+    m: &'a FastMtdp,
+    cond: CondState,
+    kv: Vec<Option<MemoryKv>>,
+    x: Vec<f32>,
+    c: Vec<f32>,
+    silu_c: Vec<f32>,
+    mods: Vec<f32>,
+    s: Scratch,
+}
+
+impl FastModel for FastMtdp {
+    fn session<'a>(&'a self, cond: Option<&[f32]>) -> Result<Box<dyn FastSession + 'a>> {
+        let c = &self.common;
+        let mut s = scratch_for(c, self.cond.rows, 4 * c.n);
+        let state = CondState::start(&self.cond, &self.pool, cond, &mut s)?;
+        let kv = self
+            .blocks
+            .iter()
+            .map(|b| {
+                b.cross()
+                    .map(|ca| ca.memory_kv(&self.pool, &state.memory, self.cond.rows))
+            })
+            .collect();
+        let width = self.blocks.iter().map(|b| b.ada.width()).max().unwrap_or(0);
+        Ok(Box::new(MtdpSession {
+            m: self,
+            cond: state,
+            kv,
+            x: vec![0.0; c.horizon * c.n],
+            c: vec![0.0; c.n],
+            silu_c: vec![0.0; c.n],
+            mods: vec![0.0; width.max(2 * c.n)],
+            s,
+        }))
+    }
+
+    fn threads(&self) -> usize {
+        self.pool.threads()
+    }
+}
+
+impl FastSession for MtdpSession<'_> {
+    fn forward(&mut self, sample: &[f32], t: f32, out: &mut [f32]) -> Result<()> {
+        let m = self.m;
+        let (c, pool) = (&m.common, &m.pool);
+        let all = self.cond.step(&m.cond, pool, t, &mut self.s);
+        for (b, kv) in m.blocks.iter().zip(self.kv.iter_mut()) {
+            if let (Some(ca), Some(kv)) = (b.cross(), kv.as_mut()) {
+                refresh_kv(ca, pool, &self.cond.memory, c.n, all, kv);
+            }
+        }
+        m.cond_proj.forward(pool, &self.cond.memory, 1, &mut self.c);
+        kernels::silu(&self.c, &mut self.silu_c);
+        c.embed(pool, sample, &mut self.x)?;
+        for (b, kv) in m.blocks.iter().zip(&self.kv) {
+            let w = b.ada.width();
+            b.ada.forward(pool, &self.silu_c, &mut self.mods[..w]);
+            b.forward(
+                pool,
+                &mut self.x,
+                c.horizon,
+                c.n,
+                &self.mods[..w],
+                kv.as_ref(),
+                c.mask.as_deref(),
+                c.mem_mask.as_deref(),
+                &mut self.s,
+            )?;
+        }
+        m.fin.forward(
+            pool,
+            &self.x,
+            c,
+            &self.silu_c,
+            &mut self.mods,
+            &mut self.s,
+            out,
+        )
+    }
+}
+
+/// Fast DP-DiT.
+pub struct FastDit {
+    common: Common,
+    freqs: Vec<f32>,
+    t0: FLinear,
+    t2: FLinear,
+    cond_emb: Option<FLinear>,
+    blocks: Vec<FModBlock>,
+    fin: FFinal,
+    pool: Pool,
+}
+
+impl FastDit {
+    pub fn from(m: &DpDit, threads: usize) -> Result<Self> {
+        let (h, n) = (m.pos_emb.dim(1)?, m.pos_emb.dim(2)?);
+        Ok(Self {
+            common: Common {
+                input_emb: FLinear::from(&m.input_emb)?,
+                pos: values(&m.pos_emb)?,
+                mask: None,
+                mem_mask: None,
+                horizon: h,
+                n,
+                out_dim: m.final_layer.head.weight.dim(0)?,
+            },
+            freqs: values(&m.time_freq.freqs)?,
+            t0: FLinear::from(&m.t_mlp0)?,
+            t2: FLinear::from(&m.t_mlp2)?,
+            cond_emb: m.cond_emb.as_ref().map(FLinear::from).transpose()?,
+            blocks: m
+                .blocks
+                .iter()
+                .map(|b| FModBlock::from(b, n))
+                .collect::<Result<_>>()?,
+            fin: FFinal {
+                ada: FLinear::from(&m.final_layer.ada.linear)?,
+                head: FLinear::from(&m.final_layer.head)?,
+            },
+            pool: Pool::new(threads),
+        })
+    }
+}
+
+struct DitSession<'a> {
+    m: &'a FastDit,
+    obs_c: Vec<f32>,
+    temb: Vec<f32>,
+    h: Vec<f32>,
+    c: Vec<f32>,
+    silu_c: Vec<f32>,
+    x: Vec<f32>,
+    mods: Vec<f32>,
+    s: Scratch,
+}
+
+impl FastModel for FastDit {
+    fn session<'a>(&'a self, cond: Option<&[f32]>) -> Result<Box<dyn FastSession + 'a>> {
+        let c = &self.common;
+        let mut obs_c = vec![0.0; c.n];
+        if let Some(emb) = &self.cond_emb {
+            let v = cond.ok_or_else(|| {
+                Error::input("this model is conditioned on observations: cond is required")
+            })?;
+            if v.len() != emb.n_in {
+                return Err(Error::input(format!(
+                    "cond has {} values, expected {}",
+                    v.len(),
+                    emb.n_in
+                )));
+            }
+            emb.forward(&self.pool, v, 1, &mut obs_c);
+        }
+        let width = self.blocks.iter().map(|b| b.ada.width()).max().unwrap_or(0);
+        Ok(Box::new(DitSession {
+            m: self,
+            obs_c,
+            temb: vec![0.0; c.n],
+            h: vec![0.0; self.t0.n_out],
+            c: vec![0.0; c.n],
+            silu_c: vec![0.0; c.n],
+            x: vec![0.0; c.horizon * c.n],
+            mods: vec![0.0; width.max(2 * c.n)],
+            s: scratch_for(c, c.horizon, 4 * c.n),
+        }))
+    }
+
+    fn threads(&self) -> usize {
+        self.pool.threads()
+    }
+}
+
+impl FastSession for DitSession<'_> {
+    fn forward(&mut self, sample: &[f32], t: f32, out: &mut [f32]) -> Result<()> {
+        let m = self.m;
+        let (c, pool) = (&m.common, &m.pool);
+        time_embedding(&m.freqs, t, &mut self.temb);
+        m.t0.forward(pool, &self.temb, 1, &mut self.h);
+        kernels::silu_inplace(&mut self.h);
+        m.t2.forward(pool, &self.h, 1, &mut self.c);
+        for (v, o) in self.c.iter_mut().zip(&self.obs_c) {
+            *v += o;
+        }
+        kernels::silu(&self.c, &mut self.silu_c);
+        c.embed(pool, sample, &mut self.x)?;
+        for b in &m.blocks {
+            let w = b.ada.width();
+            b.ada.forward(pool, &self.silu_c, &mut self.mods[..w]);
+            b.forward(
+                pool,
+                &mut self.x,
+                c.horizon,
+                c.n,
+                &self.mods[..w],
+                None,
+                None,
+                None,
+                &mut self.s,
+            )?;
+        }
+        m.fin.forward(
+            pool,
+            &self.x,
+            c,
+            &self.silu_c,
+            &mut self.mods,
+            &mut self.s,
+            out,
+        )
+    }
+}

@@ -1,0 +1,158 @@
+//! The batch-1 fast path (`mtdp::fast`) computes what the candle modules compute: every
+//! transformer family and variant, causal or not, MLP or transformer condition encoder, with
+//! every weight random (so that zero-initialised gates and projections do not hide mistakes),
+//! on one forward and on whole DDPM / DDIM chunks, with one and with two threads.
+
+use std::collections::BTreeMap;
+
+use candle_core::{Device, Tensor};
+use mtdp::config::PolicyConfig;
+use mtdp::diffusion::{SamplerKind, SamplerSpec, TimestepSpacing};
+use mtdp::model::ModelConfig;
+use mtdp::normalizer::{Affine, LinearNormalizer};
+use mtdp::policy::{randn, Policy, PredictOptions};
+
+fn max_abs(a: &[f32], b: &[f32]) -> f32 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max)
+}
+
+/// A policy of `cfg` with every weight drawn from N(0, 0.1^2) (biases included).
+fn random_policy(cfg: PolicyConfig, seed: u64, threads: usize) -> Policy {
+    let dev = Device::Cpu;
+    let mut norm = LinearNormalizer::default();
+    norm.insert("action", Affine::identity(cfg.action_dim, &dev).unwrap());
+    for l in &cfg.obs.low_dim {
+        norm.insert(l.name.clone(), Affine::identity(l.dim, &dev).unwrap());
+    }
+    let (p, vm) = Policy::init_trainable(cfg.clone(), norm.clone(), seed, &dev).unwrap();
+    drop(p);
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(seed + 1);
+    let mut weights = BTreeMap::new();
+    for (name, t) in mtdp::checkpoint::varmap_tensors(&vm).unwrap() {
+        let r = (randn(&mut rng, t.dims(), &dev).unwrap() * 0.1).unwrap();
+        weights.insert(name, r);
+    }
+    let mut policy = Policy::from_tensors(cfg, weights, norm, &dev).unwrap();
+    assert!(policy.enable_fast_path(Some(threads)).unwrap());
+    policy
+}
+
+fn configs() -> Vec<(String, PolicyConfig)> {
+    let mut out = vec![];
+    for model in [
+        "dp_transformer",
+        "mtdp:m_self_attention",
+        "mtdp:m_cross_attention",
+        "mtdp:dit_self_attention",
+        "mtdp:dit_cross_attention",
+        "dp_dit",
+    ] {
+        let cfg = mtdp::presets::policy_config("tiny", model).unwrap();
+        out.push((model.to_string(), cfg.clone()));
+        let mut nc = cfg.clone();
+        match &mut nc.model {
+            ModelConfig::DpTransformer(c) => {
+                c.causal_attn = false;
+                c.n_cond_layers = 2;
+            }
+            ModelConfig::Mtdp(c) => {
+                c.causal_attn = false;
+                c.n_cond_layers = 2;
+            }
+            _ => continue,
+        }
+        out.push((format!("{model} (non-causal, 2 encoder layers)"), nc));
+    }
+    out
+}
+
+#[test]
+fn fast_forward_matches_candle_for_every_transformer_family() {
+    let dev = Device::Cpu;
+    for (name, cfg) in configs() {
+        for threads in [1, 2] {
+            let policy = random_policy(cfg.clone(), 7, threads);
+            let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(3);
+            let cond = randn(&mut rng, &[1, cfg.n_obs_steps, cfg.obs.feature_dim()], &dev).unwrap();
+            let cond_v = cond.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let fast = policy.fast_model().expect("fast path");
+            let mut session = fast.session(Some(&cond_v)).unwrap();
+            // Several steps in one session: the per-chunk caches must not go stale.
+            for t in [99u32, 50, 0] {
+                let x = randn(&mut rng, &[1, cfg.horizon, cfg.action_dim], &dev).unwrap();
+                let want = policy
+                    .model()
+                    .forward(&x, &Tensor::new(&[t as f32], &dev).unwrap(), Some(&cond))
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap();
+                let mut got = vec![0f32; want.len()];
+                let xv = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                session.forward(&xv, t as f32, &mut got).unwrap();
+                let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
+                let err = max_abs(&got, &want);
+                assert!(
+                    err <= 2e-5 * scale,
+                    "{name}, {threads} thread(s), t={t}: max abs error {err} (output scale {scale})"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn fast_chunks_match_candle_chunks() {
+    let dev = Device::Cpu;
+    for (name, cfg) in configs() {
+        let mut policy = random_policy(cfg.clone(), 11, 2);
+        let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(5);
+        let cond = randn(&mut rng, &[1, cfg.n_obs_steps, cfg.obs.feature_dim()], &dev).unwrap();
+        for (kind, steps) in [(SamplerKind::Ddpm, 100), (SamplerKind::Ddim, 10)] {
+            let opts = PredictOptions {
+                sampler: Some(SamplerSpec {
+                    kind,
+                    num_inference_steps: steps,
+                    timestep_spacing: TimestepSpacing::Leading,
+                    eta: 0.0,
+                }),
+                seed: 9,
+                init_noise: None,
+            };
+            let fast = policy.sample_actions(&cond, &opts).unwrap().action_pred;
+            policy.disable_fast_path();
+            let slow = policy.sample_actions(&cond, &opts).unwrap().action_pred;
+            assert!(policy.enable_fast_path(Some(2)).unwrap());
+            let a = fast.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let b = slow.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let err = max_abs(&a, &b);
+            assert!(
+                err <= 1e-4,
+                "{name} {kind:?} {steps}: chunks differ by {err}"
+            );
+        }
+    }
+}
+
+#[test]
+fn fast_session_rejects_wrong_sizes() {
+    let cfg = mtdp::presets::policy_config("tiny", "mtdp").unwrap();
+    let policy = random_policy(cfg.clone(), 1, 1);
+    let fast = policy.fast_model().unwrap();
+    let err = fast
+        .session(Some(&[0.0; 3]))
+        .err()
+        .expect("short cond must fail");
+    assert!(err.to_string().contains("cond has 3 values"), "{err}");
+    let cond = vec![0.0; cfg.n_obs_steps * cfg.obs.feature_dim()];
+    let mut s = fast.session(Some(&cond)).unwrap();
+    let mut out = vec![0.0; cfg.horizon * cfg.action_dim];
+    let err = s
+        .forward(&[0.0; 5], 10.0, &mut out)
+        .expect_err("short sample must fail");
+    assert!(err.to_string().contains("sample has 5 values"), "{err}");
+}
