@@ -1,13 +1,16 @@
 #!/usr/bin/env bash
 # The main job: simulated PushT episodes driven by the Rust policy node over ROS 2 topics.
 #   scripts/demo.sh [--task pusht] [--model mtdp|mtdp_i|dp_transformer|...] [--episodes N]
-#                   [--params FILE] [--out DIR] [--seed S]
+#                   [--params FILE] [--out DIR] [--seed S] [--checkpoint F]
+#                   [--sampler ddpm|ddim|dpmpp --steps N]
+# --checkpoint / --sampler / --steps override the parameter file (`-p name:=value`).
 # Starts target/release/mtdp_node with config/<task>_lowdim_<model>.yaml (loopback DDS, a
 # fresh ROS_DOMAIN_ID), runs the simulator bridge for N episodes, prints the results table and
 # writes a rollout video of the first episode under --out.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 task=pusht model=mtdp episodes=3 out=out/demo params="" seed=100000
+checkpoint="" sampler="" steps=""
 while [ $# -gt 0 ]; do
   case "$1" in
     --task) task=$2; shift 2 ;;
@@ -16,6 +19,9 @@ while [ $# -gt 0 ]; do
     --params) params=$2; shift 2 ;;
     --out) out=$2; shift 2 ;;
     --seed) seed=$2; shift 2 ;;
+    --checkpoint) checkpoint=$2; shift 2 ;;
+    --sampler) sampler=$2; shift 2 ;;
+    --steps) steps=$2; shift 2 ;;
     *) echo "demo.sh: unknown option $1" >&2; exit 2 ;;
   esac
 done
@@ -30,7 +36,11 @@ export ROS_DOMAIN_ID=${ROS_DOMAIN_ID:-$(( 100 + $$ % 100 ))}
 export ROS_LOCALHOST_ONLY=1
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 echo "demo: task $task, params $params, $episodes episode(s), ROS_DOMAIN_ID $ROS_DOMAIN_ID"
-"$node" --ros-args --params-file "$params" > "$out/node.log" 2>&1 &
+overrides=()
+[ -z "$checkpoint" ] || overrides+=(-p "checkpoint:=$checkpoint")
+[ -z "$sampler" ] || overrides+=(-p "sampler:=$sampler")
+[ -z "$steps" ] || overrides+=(-p "num_inference_steps:=$steps")
+"$node" --ros-args --params-file "$params" "${overrides[@]}" > "$out/node.log" 2>&1 &
 node_pid=$!
 trap 'kill $node_pid 2>/dev/null || true; wait $node_pid 2>/dev/null || true' EXIT
 "$py" -m sim_bridge_py run --task "$task" --episodes "$episodes" --seed "$seed" --out "$out" \
