@@ -1,7 +1,8 @@
 //! Training end to end on tiny datasets written by the Python packages users make them with
 //! (zarr v2 for diffusion_policy's replay buffer, h5py for robomimic): the loss falls, the EMA
 //! policy reproduces a training window's actions (it memorised them), a stopped run resumes
-//! exactly, and bad datasets give errors naming the file and the key.
+//! exactly (also after Ctrl-C of the `mtdp train` CLI), and bad datasets give errors naming
+//! the file and the key.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -62,6 +63,10 @@ with h5py.File(d + '/demo.hdf5', 'w') as f:
 }
 
 fn config(dir: &Path, format: &str, key: &str, steps_epochs: u64) -> TrainConfig {
+    serde_yaml::from_str(&config_yaml(dir, format, key, steps_epochs)).unwrap()
+}
+
+fn config_yaml(dir: &Path, format: &str, key: &str, steps_epochs: u64) -> String {
     let (path, fmt) = match format {
         "zarr" => (dir.join("pusht.zarr"), "replay_zarr"),
         _ => (dir.join("demo.hdf5"), "robomimic_hdf5"),
@@ -91,7 +96,7 @@ log_every_steps: 1
 "#,
         path = path.display()
     );
-    serde_yaml::from_str(&yaml).unwrap()
+    yaml
 }
 
 fn tmp(name: &str) -> PathBuf {
@@ -250,6 +255,91 @@ fn resume_continues_exactly() {
         worst = worst.max(d);
     }
     assert!(worst <= 1e-6, "resumed weights differ by {worst}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `mtdp train` stops cleanly on SIGINT: exit status 0, a loadable `latest` checkpoint and
+/// training state at the step it stopped, and `--resume` continues from that step.
+#[test]
+fn ctrl_c_saves_and_resume_continues() {
+    let dir = tmp("ctrlc");
+    make_data(&dir);
+    let cfg_path = dir.join("train.yaml");
+    std::fs::write(&cfg_path, config_yaml(&dir, "zarr", "state", 1_000_000)).unwrap();
+    let run = dir.join("run");
+    let bin = env!("CARGO_BIN_EXE_mtdp");
+    let child = Command::new(bin)
+        .args(["train", "--quiet", "--config"])
+        .arg(&cfg_path)
+        .arg("--out")
+        .arg(&run)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // wait until it has logged some steps, then interrupt it
+    let log = run.join("train_log.csv");
+    let t0 = std::time::Instant::now();
+    while std::fs::read_to_string(&log).map_or(0, |s| s.lines().count()) < 20 {
+        assert!(
+            t0.elapsed().as_secs() < 120,
+            "no training steps logged in 120 s"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let status = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let out = child.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success(),
+        "exit {:?}\n{stdout}\n{stderr}",
+        out.status
+    );
+    assert!(stderr.contains("stopping: saving a checkpoint"), "{stderr}");
+    assert!(
+        stdout.contains("stopped early; continue with --resume"),
+        "{stdout}"
+    );
+    let steps: u64 = stdout.split_whitespace().next().unwrap().parse().unwrap();
+    assert!(steps >= 19, "stopped after {steps} steps");
+    Policy::load(&run.join("latest.safetensors")).expect("latest checkpoint loads");
+    assert!(run.join("latest.state.safetensors").exists());
+    // resume for 5 more steps: the log continues from the saved step
+    let out = Command::new(bin)
+        .args(["train", "--quiet", "--resume", "--max-steps"])
+        .arg((steps + 5).to_string())
+        .arg("--config")
+        .arg(&cfg_path)
+        .arg("--out")
+        .arg(&run)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let resumed: u64 = String::from_utf8_lossy(&out.stdout)
+        .split_whitespace()
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert_eq!(resumed, steps + 5);
+    let last_step: u64 = std::fs::read_to_string(&log)
+        .unwrap()
+        .lines()
+        .last()
+        .and_then(|l| l.split(',').next().map(str::to_owned))
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert_eq!(last_step, steps + 5);
     std::fs::remove_dir_all(&dir).ok();
 }
 
