@@ -476,6 +476,38 @@ fn dpmpp_survives_repeated_timesteps() {
     );
 }
 
+/// A slightly wrong noise prediction at t = 99 must not throw the sample out of the data range:
+/// with `clip_sample` DPM-Solver++ clips its x0 prediction (diffusers does not, and its first
+/// step divides by sqrt(alpha_bar(99)) ~ 0.006).
+#[test]
+fn dpmpp_clips_the_x0_prediction_like_ddim() {
+    let s = dp_schedule();
+    let mut dpm = make_sampler(
+        &s,
+        &spec(SamplerKind::Dpmpp, 10, TimestepSpacing::Leading, 0.0),
+    )
+    .unwrap();
+    let dev = candle_core::Device::Cpu;
+    let mut x = Tensor::full(0.3f32, (1, 16, 2), &dev).unwrap();
+    let ts = dpm.timesteps().to_vec();
+    for i in 0..ts.len() {
+        // the noise prediction is off by 0.1 everywhere
+        let eps = x.ones_like().unwrap().affine(0.1, 0.0).unwrap();
+        x = dpm.step(&eps, i, &x, None).unwrap();
+    }
+    let max = x
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert!(
+        max <= 1.0 + 1e-6,
+        "DPM-Solver++ left the clip range: max |x| = {max}"
+    );
+}
+
 #[test]
 fn make_sampler_rejects_bad_step_counts() {
     let s = dp_schedule();

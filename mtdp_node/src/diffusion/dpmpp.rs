@@ -11,8 +11,13 @@
 //! step had zero length (a repeated timestep, which `linspace` yields for N close to T) the step
 //! falls back to first order, where diffusers divides by zero.
 //!
-//! As in diffusers, `clip_sample` does not apply here (no thresholding); epsilon and sample
-//! predictions are supported.
+//! One deliberate difference from diffusers: with `clip_sample` the x0 prediction is clipped to
+//! `[-clip_sample_range, clip_sample_range]`, as DDPM and DDIM do. diffusers' DPM-Solver has no
+//! such option, and on diffusion_policy's `squaredcos_cap_v2` schedule its first step divides
+//! the predicted noise by sqrt(alpha_bar(99)) ~ 0.006: a trained policy's small noise errors
+//! then come out as actions hundreds of times outside the data range (seen through the node:
+//! PushT targets of -1300 and 7000 where the table is 0-512). Epsilon and sample predictions
+//! are supported.
 //!
 //! The solver is deterministic (`needs_noise` is always false); the x0 prediction of the
 //! previous step is kept between calls and cleared by [`Sampler::reset`] or at step 0.
@@ -41,6 +46,8 @@ pub struct DpmSolverPP {
     timesteps: Vec<usize>,
     coefs: Vec<StepCoef>,
     prediction: PredictionType,
+    /// `clip_sample_range` when the schedule clips the x0 prediction
+    clip: Option<f64>,
     /// (step index, x0 prediction) of the last step taken
     history: Option<(usize, Tensor)>,
 }
@@ -96,6 +103,7 @@ impl DpmSolverPP {
             timesteps,
             coefs,
             prediction: cfg.prediction_type,
+            clip: cfg.clip_sample.then_some(cfg.clip_sample_range),
             history: None,
         })
     }
@@ -128,6 +136,10 @@ impl Sampler for DpmSolverPP {
                     - model_output.affine(c.sigma_s / c.alpha_s, 0.0)?)?
             }
             PredictionType::Sample => model_output.clone(),
+        };
+        let x0 = match self.clip {
+            Some(r) => x0.clamp(-r, r)?,
+            None => x0,
         };
         let prev = match (c.second, self.history.take()) {
             (Some((b0, b1)), Some((j, m1))) if j + 1 == i => {
