@@ -333,7 +333,52 @@ struct FFinal {
     head: FLinear,
 }
 
+fn mod_blocks(
+    blocks: &[crate::nn::modulation::ModulatedBlock],
+    n: usize,
+) -> Result<Vec<FModBlock>> {
+    blocks.iter().map(|b| FModBlock::from(b, n)).collect()
+}
+
+/// Runs the Modulated Attention blocks over `x`: each block's modulation from SiLU(c), then
+/// the block; `kv(i)` gives block i's memory keys/values (None without cross-attention).
+#[allow(clippy::too_many_arguments)]
+fn run_blocks<'k>(
+    blocks: &[FModBlock],
+    pool: &Pool,
+    c: &Common,
+    silu_c: &[f32],
+    mods: &mut [f32],
+    x: &mut [f32],
+    kv: impl Fn(usize) -> Option<&'k MemoryKv>,
+    s: &mut Scratch,
+) -> Result<()> {
+    for (i, b) in blocks.iter().enumerate() {
+        let w = b.ada.width();
+        b.ada.forward(pool, silu_c, &mut mods[..w]);
+        b.forward(
+            pool,
+            x,
+            c.horizon,
+            c.n,
+            &mods[..w],
+            kv(i),
+            c.mask.as_deref(),
+            c.mem_mask.as_deref(),
+            s,
+        )?;
+    }
+    Ok(())
+}
+
 impl FFinal {
+    fn from(f: &crate::model::mtdp::ModulatedHead) -> Result<Self> {
+        Ok(Self {
+            ada: FLinear::from(&f.ada.linear)?,
+            head: FLinear::from(&f.head)?,
+        })
+    }
+
     #[allow(clippy::too_many_arguments)]
     fn forward(
         &self,
@@ -384,15 +429,8 @@ impl FastMtdp {
             },
             cond: FCondPath::from(&m.cond, n, m.t_cond, cond_dim)?,
             cond_proj: FLinear::from(&m.cond_proj)?,
-            blocks: m
-                .blocks
-                .iter()
-                .map(|b| FModBlock::from(b, n))
-                .collect::<Result<_>>()?,
-            fin: FFinal {
-                ada: FLinear::from(&m.final_layer.ada.linear)?,
-                head: FLinear::from(&m.final_layer.head)?,
-            },
+            blocks: mod_blocks(&m.blocks, n)?,
+            fin: FFinal::from(&m.final_layer)?,
             pool: Pool::new(threads),
         })
     }
@@ -453,21 +491,17 @@ impl FastSession for MtdpSession<'_> {
         m.cond_proj.forward(pool, &self.cond.memory, 1, &mut self.c);
         kernels::silu(&self.c, &mut self.silu_c);
         c.embed(pool, sample, &mut self.x)?;
-        for (b, kv) in m.blocks.iter().zip(&self.kv) {
-            let w = b.ada.width();
-            b.ada.forward(pool, &self.silu_c, &mut self.mods[..w]);
-            b.forward(
-                pool,
-                &mut self.x,
-                c.horizon,
-                c.n,
-                &self.mods[..w],
-                kv.as_ref(),
-                c.mask.as_deref(),
-                c.mem_mask.as_deref(),
-                &mut self.s,
-            )?;
-        }
+        let kv = &self.kv;
+        run_blocks(
+            &m.blocks,
+            pool,
+            c,
+            &self.silu_c,
+            &mut self.mods,
+            &mut self.x,
+            |i| kv[i].as_ref(),
+            &mut self.s,
+        )?;
         m.fin.forward(
             pool,
             &self.x,
@@ -509,15 +543,8 @@ impl FastDit {
             t0: FLinear::from(&m.t_mlp0)?,
             t2: FLinear::from(&m.t_mlp2)?,
             cond_emb: m.cond_emb.as_ref().map(FLinear::from).transpose()?,
-            blocks: m
-                .blocks
-                .iter()
-                .map(|b| FModBlock::from(b, n))
-                .collect::<Result<_>>()?,
-            fin: FFinal {
-                ada: FLinear::from(&m.final_layer.ada.linear)?,
-                head: FLinear::from(&m.final_layer.head)?,
-            },
+            blocks: mod_blocks(&m.blocks, n)?,
+            fin: FFinal::from(&m.final_layer)?,
             pool: Pool::new(threads),
         })
     }
@@ -584,21 +611,16 @@ impl FastSession for DitSession<'_> {
         }
         kernels::silu(&self.c, &mut self.silu_c);
         c.embed(pool, sample, &mut self.x)?;
-        for b in &m.blocks {
-            let w = b.ada.width();
-            b.ada.forward(pool, &self.silu_c, &mut self.mods[..w]);
-            b.forward(
-                pool,
-                &mut self.x,
-                c.horizon,
-                c.n,
-                &self.mods[..w],
-                None,
-                None,
-                None,
-                &mut self.s,
-            )?;
-        }
+        run_blocks(
+            &m.blocks,
+            pool,
+            c,
+            &self.silu_c,
+            &mut self.mods,
+            &mut self.x,
+            |_| None,
+            &mut self.s,
+        )?;
         m.fin.forward(
             pool,
             &self.x,
