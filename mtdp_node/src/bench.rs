@@ -181,29 +181,28 @@ pub fn run(
     let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(0);
     let cond = randn(&mut rng, &[1, cfg.n_obs_steps, cfg.obs.feature_dim()], &dev)?;
     let x = randn(&mut rng, &[1, cfg.horizon, cfg.action_dim], &dev)?;
-    let t = Tensor::new(&[50f32], &dev)?;
-    let mut fwd = vec![];
+    let t = 50f32;
+    let t_tensor = Tensor::new(&[t], &dev)?;
+    // the forward the policy runs at batch 1: the fast path when there is one
     let fast = policy.fast_model();
-    if let Some(fast) = fast {
-        let cond_v = cond.flatten_all()?.to_vec1::<f32>()?;
-        let x_v = x.flatten_all()?.to_vec1::<f32>()?;
-        let mut out = vec![0f32; x_v.len()];
-        let mut session = fast.session(Some(&cond_v))?;
-        for i in 0..(runs + warmup) {
-            let s = Instant::now();
-            session.forward(&x_v, 50.0, &mut out)?;
-            if i >= warmup {
-                fwd.push(ms(s));
+    let x_v = x.flatten_all()?.to_vec1::<f32>()?;
+    let mut out = vec![0f32; x_v.len()];
+    let mut session = match fast {
+        Some(f) => Some(f.session(Some(&cond.flatten_all()?.to_vec1::<f32>()?))?),
+        None => None,
+    };
+    let mut fwd = vec![];
+    for i in 0..(runs + warmup) {
+        let s = Instant::now();
+        match session.as_mut() {
+            Some(session) => session.forward(&x_v, t, &mut out)?,
+            None => {
+                let y = policy.model().forward(&x, &t_tensor, Some(&cond))?;
+                let _ = y.sum_all()?.to_scalar::<f32>()?;
             }
         }
-    } else {
-        for i in 0..(runs + warmup) {
-            let s = Instant::now();
-            let y = policy.model().forward(&x, &t, Some(&cond))?;
-            let _ = y.sum_all()?.to_scalar::<f32>()?;
-            if i >= warmup {
-                fwd.push(ms(s));
-            }
+        if i >= warmup {
+            fwd.push(ms(s));
         }
     }
     let opts = PredictOptions {

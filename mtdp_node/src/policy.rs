@@ -347,26 +347,26 @@ impl Policy {
             None => randn(&mut rng, &[b, h, da], &self.device)?,
         };
         let steps: Vec<usize> = sampler.timesteps().to_vec();
-        if let (Some(fast), 1) = (&self.fast, b) {
-            let cond_v = cond.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
-            let mut session = fast.session(Some(&cond_v))?;
-            let mut out = vec![0f32; h * da];
-            for (i, &t) in steps.iter().enumerate() {
-                let xv = x.flatten_all()?.to_vec1::<f32>()?;
-                session.forward(&xv, t as f32, &mut out)?;
-                let out_t = Tensor::from_slice(&out, (1, h, da), &self.device)?;
-                let noise = if sampler.needs_noise(i) {
-                    Some(randn(&mut rng, &[b, h, da], &self.device)?)
-                } else {
-                    None
-                };
-                x = sampler.step(&out_t, i, &x, noise.as_ref())?;
+        // batch 1 runs on the fast copy of the network when there is one
+        let mut session = match (&self.fast, b) {
+            (Some(fast), 1) => {
+                let cond_v = cond.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+                Some(fast.session(Some(&cond_v))?)
             }
-            return self.finish_chunk(&x);
-        }
+            _ => None,
+        };
+        let mut fast_out = vec![0f32; h * da];
         for (i, &t) in steps.iter().enumerate() {
-            let tt = Tensor::full(t as f32, b, &self.device)?;
-            let out = self.model.forward(&x, &tt, Some(cond))?;
+            let out = match session.as_mut() {
+                Some(s) => {
+                    s.forward(&x.flatten_all()?.to_vec1::<f32>()?, t as f32, &mut fast_out)?;
+                    Tensor::from_slice(&fast_out, (1, h, da), &self.device)?
+                }
+                None => {
+                    let tt = Tensor::full(t as f32, b, &self.device)?;
+                    self.model.forward(&x, &tt, Some(cond))?
+                }
+            };
             let noise = if sampler.needs_noise(i) {
                 Some(randn(&mut rng, &[b, h, da], &self.device)?)
             } else {
@@ -374,12 +374,7 @@ impl Policy {
             };
             x = sampler.step(&out, i, &x, noise.as_ref())?;
         }
-        self.finish_chunk(&x)
-    }
-
-    /// Un-normalizes a final sample into the chunk.
-    fn finish_chunk(&self, x: &Tensor) -> Result<ActionChunk> {
-        let action_pred = self.normalizer.get("action")?.unnormalize(x)?;
+        let action_pred = self.normalizer.get("action")?.unnormalize(&x)?;
         let action = action_pred.narrow(1, self.cfg.action_start(), self.cfg.n_action_steps)?;
         Ok(ActionChunk {
             action,

@@ -1,9 +1,9 @@
 //! The numeric kernels of the batch-1 fast path, on plain `f32` slices (row-major).
 //!
 //! The dense layer is written as dot products of an input row with weight rows, in PyTorch's
-//! `(out, in)` layout, so weights are used as stored. Bodies are portable Rust over fixed-size
-//! lane arrays, compiled twice on x86-64: once for the baseline and once with AVX2 + FMA
-//! (chosen at run time), which LLVM turns into 256-bit FMA loops. On aarch64 NEON is baseline.
+//! `(out, in)` layout, so weights are used as stored. On x86-64 with AVX2 + FMA (detected at
+//! run time) the dense layer and GELU use intrinsics; elsewhere the portable bodies (plain Rust
+//! over fixed-size lane arrays, which LLVM vectorizes; NEON is baseline on aarch64) run.
 
 /// Lanes of the accumulators (one 256-bit register of f32).
 const L: usize = 8;
@@ -131,14 +131,17 @@ unsafe fn linear_avx2(
     while j < j1 {
         let nj = (j1 - j).min(4);
         let wrow: [*const f32; 4] = std::array::from_fn(|r| wp.add((j + r.min(nj - 1)) * k));
-        // The next block's rows, fetched into cache while this block computes (batch-1
-        // products are bound by how fast weights stream in, not by arithmetic).
-        let jn = (j + 4).min(j1.saturating_sub(1)).max(j);
-        let wnext: [*const f32; 4] =
-            std::array::from_fn(|r| wp.add((jn + r).min(j1.max(1) - 1) * k));
-        let jf = (j + 16).min(j1.max(1) - 1);
-        let wfar: [*const f32; 4] =
-            std::array::from_fn(|r| wp.add((jf + r).min(j1.max(1) - 1) * k));
+        // Rows 4 and 16 ahead (clamped to this call's last row) are fetched into L1 / L2 while
+        // this block computes: batch-1 products are bound by how fast weights stream in.
+        let ahead = |d: usize, r: usize| wp.add((j + d + r).min(j1 - 1) * k);
+        let mut q = 0;
+        while q < k {
+            for r in 0..4 {
+                _mm_prefetch(ahead(4, r).add(q) as *const i8, _MM_HINT_T0);
+                _mm_prefetch(ahead(16, r).add(q) as *const i8, _MM_HINT_T1);
+            }
+            q += 16;
+        }
         let mut i = 0;
         while i < m {
             let ni = (m - i).min(2);
@@ -146,18 +149,6 @@ unsafe fn linear_avx2(
             let x1 = xp.add((i + ni - 1) * k);
             let mut a = [_mm256_setzero_ps(); 8];
             let mut p = 0;
-            if i == 0 {
-                let mut q = 0;
-                while q < k {
-                    for wn in &wnext {
-                        _mm_prefetch(wn.add(q) as *const i8, _MM_HINT_T0);
-                    }
-                    for wf in &wfar {
-                        _mm_prefetch(wf.add(q) as *const i8, _MM_HINT_T1);
-                    }
-                    q += 16;
-                }
-            }
             while p < kv {
                 let xa = _mm256_loadu_ps(x0.add(p));
                 let xb = _mm256_loadu_ps(x1.add(p));
@@ -403,9 +394,8 @@ pub fn mish(x: &mut [f32]) {
 
 /// SiLU, `x * sigmoid(x)`, into `y`.
 pub fn silu(x: &[f32], y: &mut [f32]) {
-    for (o, v) in y.iter_mut().zip(x) {
-        *o = v / (1.0 + (-v).exp());
-    }
+    y.copy_from_slice(x);
+    silu_inplace(y);
 }
 
 /// SiLU in place.
@@ -506,15 +496,20 @@ mod tests {
                 .map(|i| ((i * 5 % 11) as f32 - 5.0) / 9.0)
                 .collect();
             let b: Vec<f32> = (0..n).map(|i| i as f32 * 0.1).collect();
+            let r = lin_ref(&x, m, k, &w, n, &b);
+            // the dispatched kernel (AVX2 here) and the portable body, which other CPUs run
             let mut y = vec![f32::NAN; m * n];
             // SAFETY: y holds m * n floats, single thread.
             unsafe { linear_cols(&x, m, k, &w, Some(&b), OutPtr(y.as_mut_ptr()), n, 0, n) };
-            let r = lin_ref(&x, m, k, &w, n, &b);
-            for (a, b) in y.iter().zip(&r) {
-                assert!(
-                    (a - b).abs() <= 1e-4 * b.abs().max(1.0),
-                    "{m}x{k}x{n}: {a} vs {b}"
-                );
+            let mut y_portable = vec![f32::NAN; m * n];
+            linear_body::<Plain>(&x, m, k, &w, Some(&b), y_portable.as_mut_ptr(), n, 0, n);
+            for (name, y) in [("dispatched", &y), ("portable", &y_portable)] {
+                for (a, b) in y.iter().zip(&r) {
+                    assert!(
+                        (a - b).abs() <= 1e-4 * b.abs().max(1.0),
+                        "{name} {m}x{k}x{n}: {a} vs {b}"
+                    );
+                }
             }
         }
     }
@@ -547,6 +542,21 @@ mod tests {
     }
 
     #[test]
+    fn gelu_vector_path_equals_scalar_path() {
+        let xs: Vec<f32> = (0..1003).map(|i| (i as f32 - 500.0) * 0.013).collect();
+        let mut a = xs.clone();
+        gelu_erf(&mut a);
+        let mut b = xs.clone();
+        gelu_body(&mut b);
+        let d = a
+            .iter()
+            .zip(&b)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(d <= 1e-6, "GELU vector vs scalar path differ by {d}");
+    }
+
+    #[test]
     fn attention_masks_and_normalises() {
         // one head, two queries, two keys; query 0 may not see key 1.
         let q = [1.0f32, 0.0, 0.0, 1.0];
@@ -566,39 +576,34 @@ mod tests {
 mod speed {
     use super::*;
 
+    /// GFLOP/s and GB/s of weights of `reps` products (m, k) x (n, k)^T.
+    fn time_linear(m: usize, k: usize, n: usize, reps: usize) -> (f64, f64) {
+        let x = vec![0.5f32; m * k];
+        let w = vec![0.25f32; n * k];
+        let mut y = vec![0f32; m * n];
+        let t = std::time::Instant::now();
+        for _ in 0..reps {
+            // SAFETY: y holds m * n floats, single thread.
+            unsafe { linear_cols(&x, m, k, &w, None, OutPtr(y.as_mut_ptr()), n, 0, n) };
+        }
+        let s = t.elapsed().as_secs_f64();
+        (
+            2.0 * (m * k * n * reps) as f64 / s / 1e9,
+            (n * k * 4 * reps) as f64 / s / 1e9,
+        )
+    }
+
     /// `cargo test --release -p mtdp_node --lib fast::kernels::speed -- --ignored --nocapture`
     #[test]
     #[ignore]
     fn kernel_speed() {
-        let (m, k, n) = (10usize, 256usize, 1024usize);
-        let x = vec![0.5f32; m * k];
-        let w = vec![0.25f32; n * k];
-        let mut y = vec![0f32; m * n];
-        let reps = 2000;
-        let t = std::time::Instant::now();
-        for _ in 0..reps {
-            unsafe { linear_cols(&x, m, k, &w, None, OutPtr(y.as_mut_ptr()), n, 0, n) };
-        }
-        let s = t.elapsed().as_secs_f64();
+        let (g, _) = time_linear(10, 256, 1024, 2000);
         println!(
-            "linear {m}x{k}x{n}: {:.1} GFLOP/s (avx2 {})",
-            2.0 * (m * k * n * reps) as f64 / s / 1e9,
+            "linear 10x256x1024: {g:.1} GFLOP/s (avx2 {})",
             has_avx2_fma()
         );
-        let n = 36 * 1024;
-        let w = vec![0.25f32; n * k];
-        let mut y = vec![0f32; m * n];
-        let reps = 50;
-        let t = std::time::Instant::now();
-        for _ in 0..reps {
-            unsafe { linear_cols(&x, m, k, &w, None, OutPtr(y.as_mut_ptr()), n, 0, n) };
-        }
-        let s = t.elapsed().as_secs_f64();
-        println!(
-            "linear {m}x{k}x{n} (36 MiB of weights): {:.1} GFLOP/s, {:.1} GB/s",
-            2.0 * (m * k * n * reps) as f64 / s / 1e9,
-            (n * k * 4 * reps) as f64 / s / 1e9
-        );
+        let (g, bw) = time_linear(10, 256, 36 * 1024, 50);
+        println!("linear 10x256x36864 (36 MiB of weights): {g:.1} GFLOP/s, {bw:.1} GB/s");
         let src: Vec<f32> = (0..10 * 1024)
             .map(|i| (i % 97) as f32 * 0.05 - 2.0)
             .collect();
@@ -612,16 +617,5 @@ mod speed {
             "gelu 10x1024: {:.1} us",
             t.elapsed().as_secs_f64() / 200.0 * 1e6
         );
-        let xs: Vec<f32> = (0..1003).map(|i| (i as f32 - 500.0) * 0.013).collect();
-        let mut a = xs.clone();
-        gelu_erf(&mut a);
-        let mut b = xs.clone();
-        gelu_body(&mut b);
-        let d = a
-            .iter()
-            .zip(&b)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0f32, f32::max);
-        println!("gelu simd vs scalar max diff {d:e}");
     }
 }

@@ -26,68 +26,52 @@ pub(crate) struct FLinear {
 }
 
 impl FLinear {
-    pub fn from(l: &Linear) -> Result<Self> {
-        let (n_out, n_in) = l.weight.dims2()?;
+    pub fn new(w: &Tensor, b: Option<&Tensor>) -> Result<Self> {
+        let (n_out, n_in) = w.dims2()?;
         Ok(Self {
-            w: values(&l.weight)?,
-            b: l.bias.as_ref().map(values).transpose()?,
+            w: values(w)?,
+            b: b.map(values).transpose()?,
             n_in,
             n_out,
         })
     }
 
-    pub fn from_parts(w: &Tensor, b: &Tensor) -> Result<Self> {
-        let (n_out, n_in) = w.dims2()?;
-        Ok(Self {
-            w: values(w)?,
-            b: Some(values(b)?),
-            n_in,
-            n_out,
-        })
+    pub fn from(l: &Linear) -> Result<Self> {
+        Self::new(&l.weight, l.bias.as_ref())
     }
 
     /// `y` (m, n_out) from `x` (m, n_in); output columns split across the pool.
     pub fn forward(&self, pool: &Pool, x: &[f32], m: usize, y: &mut [f32]) {
-        self.forward_strided(pool, x, m, y, self.n_out, 0);
+        self.forward_outputs(pool, x, m, 0..self.n_out, y);
     }
 
-    /// Writes the output into columns `off..off + n_out` of `y`, whose rows have `ldy` values.
-    pub fn forward_strided(
+    /// Only the output features `outs` (a range of weight rows): `y` is (m, outs.len()).
+    /// Attention uses it to take the query, or the keys and values, from the packed
+    /// `in_proj` weight.
+    pub fn forward_outputs(
         &self,
         pool: &Pool,
         x: &[f32],
         m: usize,
+        outs: std::ops::Range<usize>,
         y: &mut [f32],
-        ldy: usize,
-        off: usize,
     ) {
-        assert!(x.len() >= m * self.n_in && ldy >= off + self.n_out && y.len() >= m * ldy);
-        assert!(m == 0 || y.len() >= (m - 1) * ldy + off + self.n_out);
-        // SAFETY: y.add(off) stays inside y (checked above).
-        let out = OutPtr(unsafe { y.as_mut_ptr().add(off) });
+        let (k, n) = (self.n_in, outs.len());
+        assert!(outs.end <= self.n_out && x.len() >= m * k && y.len() >= m * n);
+        let w = &self.w[outs.start * k..outs.end * k];
+        let b = self.b.as_deref().map(|b| &b[outs.clone()]);
+        let out = OutPtr(y.as_mut_ptr());
         // Two parts per thread, so that a thread that starts late is made up for.
-        let parts = if m * self.n_in * self.n_out < 32 * 1024 || pool.threads() == 1 {
+        let parts = if m * k * n < 32 * 1024 || pool.threads() == 1 {
             1
         } else {
-            (2 * pool.threads()).min(self.n_out.div_ceil(8))
+            (2 * pool.threads()).min(n.div_ceil(8))
         };
         let work = |part: usize| {
-            let (a, b) = split(self.n_out, parts, part, 8);
-            if a < b {
-                // SAFETY: sizes checked above; each part writes only its own columns a..b.
-                unsafe {
-                    kernels::linear_cols(
-                        x,
-                        m,
-                        self.n_in,
-                        &self.w,
-                        self.b.as_deref(),
-                        out,
-                        ldy,
-                        a,
-                        b,
-                    )
-                };
+            let (a, b_end) = split(n, parts, part, 8);
+            if a < b_end {
+                // SAFETY: sizes checked above; each part writes only its own columns.
+                unsafe { kernels::linear_cols(x, m, k, w, b, out, n, a, b_end) };
             }
         };
         pool.run(parts, &work);
@@ -140,17 +124,39 @@ impl Scratch {
     }
 }
 
+/// Shift, scale and gate of one modulated sublayer.
+type Modulation<'a> = (&'a [f32], &'a [f32], &'a [f32]);
+
+/// One pre-norm residual sublayer over `x` (rows of width `n`):
+/// `x += gate * f(LN(x) * (1 + scale) + shift)`, or `x += f(LN(x))` without modulation.
+/// `f` reads `s.norm` and writes `s.out`.
+fn sublayer(
+    x: &mut [f32],
+    n: usize,
+    norm: &FLayerNorm,
+    modulation: Option<Modulation>,
+    s: &mut Scratch,
+    f: impl FnOnce(&mut Scratch),
+) {
+    let len = x.len();
+    norm.forward(x, &mut s.norm);
+    if let Some((shift, scale, _)) = modulation {
+        kernels::modulate(&mut s.norm[..len], n, shift, scale);
+    }
+    f(s);
+    kernels::residual(x, &s.out[..len], n, modulation.map(|m| m.2));
+}
+
 /// Keys and values of a constant memory, computed once per chunk.
 pub(crate) struct MemoryKv {
     pub kv: Vec<f32>,
     pub rows: usize,
 }
 
-/// `nn.MultiheadAttention` (batch 1).
+/// `nn.MultiheadAttention` (batch 1). `in_proj` packs the query, key and value projections
+/// (rows `0..e`, `e..2e`, `2e..3e`), as PyTorch's `in_proj_weight`.
 pub(crate) struct FMha {
-    qkv: FLinear,
-    q: FLinear,
-    kv: FLinear,
+    in_proj: FLinear,
     out: FLinear,
     n_head: usize,
     e: usize,
@@ -158,21 +164,18 @@ pub(crate) struct FMha {
 
 impl FMha {
     pub fn from(a: &MultiheadAttention) -> Result<Self> {
-        let e = a.embed_dim;
         Ok(Self {
-            qkv: FLinear::from_parts(&a.w_qkv, &a.b_qkv)?,
-            q: FLinear::from_parts(&a.w_q, &a.b_q)?,
-            kv: FLinear::from_parts(&a.w_kv, &a.b_kv)?,
+            in_proj: FLinear::new(&a.w_qkv, Some(&a.b_qkv))?,
             out: FLinear::from(&a.out_proj)?,
             n_head: a.n_head,
-            e,
+            e: a.embed_dim,
         })
     }
 
     /// Self-attention of `s.norm` (l rows) into `s.out`.
     pub fn self_attn(&self, pool: &Pool, l: usize, mask: Option<&[f32]>, s: &mut Scratch) {
         let e = self.e;
-        self.qkv.forward(pool, &s.norm, l, &mut s.qkv);
+        self.in_proj.forward(pool, &s.norm, l, &mut s.qkv);
         let qkv = &s.qkv[..l * 3 * e];
         kernels::attention(
             qkv,
@@ -201,7 +204,9 @@ impl FMha {
 
     /// Keys and values of the first `rows` memory rows into the first rows of `kv`.
     pub fn fill_kv(&self, pool: &Pool, memory: &[f32], rows: usize, kv: &mut [f32]) {
-        self.kv.forward(pool, memory, rows, kv);
+        let e = self.e;
+        self.in_proj
+            .forward_outputs(pool, memory, rows, e..3 * e, kv);
     }
 
     /// Cross-attention of `s.norm` (l rows) to memory keys/values into `s.out`.
@@ -214,7 +219,8 @@ impl FMha {
         s: &mut Scratch,
     ) {
         let e = self.e;
-        self.q.forward(pool, &s.norm, l, &mut s.qkv);
+        self.in_proj
+            .forward_outputs(pool, &s.norm, l, 0..e, &mut s.qkv);
         kernels::attention(
             &s.qkv,
             e,
@@ -276,12 +282,10 @@ impl FEncoderLayer {
 
     pub fn forward(&self, pool: &Pool, x: &mut [f32], l: usize, n: usize, s: &mut Scratch) {
         let x = &mut x[..l * n];
-        self.norm1.forward(x, &mut s.norm);
-        self.sa.self_attn(pool, l, None, s);
-        kernels::residual(x, &s.out[..l * n], n, None);
-        self.norm2.forward(x, &mut s.norm);
-        self.ff.forward(pool, l, s);
-        kernels::residual(x, &s.out[..l * n], n, None);
+        sublayer(x, n, &self.norm1, None, s, |s| {
+            self.sa.self_attn(pool, l, None, s)
+        });
+        sublayer(x, n, &self.norm2, None, s, |s| self.ff.forward(pool, l, s));
     }
 }
 
@@ -324,15 +328,13 @@ impl FDecoderLayer {
         s: &mut Scratch,
     ) {
         let x = &mut x[..l * n];
-        self.norm1.forward(x, &mut s.norm);
-        self.sa.self_attn(pool, l, mask, s);
-        kernels::residual(x, &s.out[..l * n], n, None);
-        self.norm2.forward(x, &mut s.norm);
-        self.ca.cross_attn(pool, l, mem, mem_mask, s);
-        kernels::residual(x, &s.out[..l * n], n, None);
-        self.norm3.forward(x, &mut s.norm);
-        self.ff.forward(pool, l, s);
-        kernels::residual(x, &s.out[..l * n], n, None);
+        sublayer(x, n, &self.norm1, None, s, |s| {
+            self.sa.self_attn(pool, l, mask, s)
+        });
+        sublayer(x, n, &self.norm2, None, s, |s| {
+            self.ca.cross_attn(pool, l, mem, mem_mask, s)
+        });
+        sublayer(x, n, &self.norm3, None, s, |s| self.ff.forward(pool, l, s));
     }
 }
 
@@ -405,47 +407,33 @@ impl FModBlock {
     ) -> Result<()> {
         use crate::model::mtdp::Variant;
         let v = |i: usize| &m[i * n..(i + 1) * n];
+        let attn_mod = Some((v(0), v(1), v(2)));
+        // which attention sublayer the first three vectors modulate; the other one is plain
+        let (sa_mod, ca_mod) = match self.variant {
+            Variant::MSelfAttention | Variant::DitSelfAttention => (attn_mod, None),
+            Variant::MCrossAttention | Variant::DitCrossAttention => (None, attn_mod),
+        };
         let x = &mut x[..l * n];
-        let need_mem = || {
-            mem.ok_or_else(|| {
+        if let Some(sa) = &self.sa {
+            sublayer(x, n, &self.norm1, sa_mod, s, |s| {
+                sa.self_attn(pool, l, mask, s)
+            });
+        }
+        if let Some(ca) = &self.ca {
+            let mem = mem.ok_or_else(|| {
                 crate::Error::input(format!(
                     "Modulated Attention variant {} needs the encoder output",
                     self.variant.name()
                 ))
-            })
-        };
-        match self.variant {
-            Variant::MSelfAttention | Variant::DitSelfAttention => {
-                if let Some(sa) = &self.sa {
-                    self.norm1.forward(x, &mut s.norm);
-                    kernels::modulate(&mut s.norm[..l * n], n, v(0), v(1));
-                    sa.self_attn(pool, l, mask, s);
-                    kernels::residual(x, &s.out[..l * n], n, Some(v(2)));
-                }
-                if let Some(ca) = &self.ca {
-                    self.norm2.forward(x, &mut s.norm);
-                    ca.cross_attn(pool, l, need_mem()?, mem_mask, s);
-                    kernels::residual(x, &s.out[..l * n], n, None);
-                }
-            }
-            Variant::MCrossAttention | Variant::DitCrossAttention => {
-                if let Some(sa) = &self.sa {
-                    self.norm1.forward(x, &mut s.norm);
-                    sa.self_attn(pool, l, mask, s);
-                    kernels::residual(x, &s.out[..l * n], n, None);
-                }
-                if let Some(ca) = &self.ca {
-                    self.norm2.forward(x, &mut s.norm);
-                    kernels::modulate(&mut s.norm[..l * n], n, v(0), v(1));
-                    ca.cross_attn(pool, l, need_mem()?, mem_mask, s);
-                    kernels::residual(x, &s.out[..l * n], n, Some(v(2)));
-                }
-            }
+            })?;
+            sublayer(x, n, &self.norm2, ca_mod, s, |s| {
+                ca.cross_attn(pool, l, mem, mem_mask, s)
+            });
         }
-        self.norm3.forward(x, &mut s.norm);
-        kernels::modulate(&mut s.norm[..l * n], n, v(3), v(4));
-        self.ff.forward(pool, l, s);
-        kernels::residual(x, &s.out[..l * n], n, Some(v(5)));
+        let ff_mod = Some((v(3), v(4), v(5)));
+        sublayer(x, n, &self.norm3, ff_mod, s, |s| {
+            self.ff.forward(pool, l, s)
+        });
         Ok(())
     }
 }

@@ -46,7 +46,12 @@ struct FCondPath {
 }
 
 impl FCondPath {
-    fn from(c: &CondPath, n: usize, rows: usize, cond_dim: usize) -> Result<Self> {
+    fn from(c: &CondPath) -> Result<Self> {
+        let (_, rows, n) = c.cond_pos_emb.dims3()?;
+        let cond_dim = match &c.cond_obs_emb {
+            Some(l) => l.weight.dim(1)?,
+            None => 0,
+        };
         Ok(Self {
             freqs: values(&c.time_emb.freqs)?,
             obs_emb: c.cond_obs_emb.as_ref().map(FLinear::from).transpose()?,
@@ -71,10 +76,18 @@ impl FCondPath {
         matches!(self.encoder, FCondEncoder::Mlp(..))
     }
 
+    /// The time token of timestep `t` with its position, into `row` (width n).
+    fn time_token(&self, t: f32, row: &mut [f32]) {
+        time_embedding(&self.freqs, t, row);
+        for (v, p) in row.iter_mut().zip(&self.pos[..self.n]) {
+            *v += p;
+        }
+    }
+
     /// The token embeddings before the encoder: (rows, n) into `tokens`; `t` fills row 0.
     fn tokens(&self, pool: &Pool, cond: Option<&[f32]>, t: f32, tokens: &mut [f32]) -> Result<()> {
         let n = self.n;
-        time_embedding(&self.freqs, t, &mut tokens[..n]);
+        self.time_token(t, &mut tokens[..n]);
         if let Some(emb) = &self.obs_emb {
             let c = cond.ok_or_else(|| {
                 Error::input("this model is conditioned on observations: cond is required")
@@ -87,10 +100,11 @@ impl FCondPath {
                     self.cond_dim
                 )));
             }
-            emb.forward(pool, c, to, &mut tokens[n..self.rows * n]);
-        }
-        for (v, p) in tokens[..self.rows * n].iter_mut().zip(&self.pos) {
-            *v += p;
+            let obs = &mut tokens[n..self.rows * n];
+            emb.forward(pool, c, to, obs);
+            for (v, p) in obs.iter_mut().zip(&self.pos[n..]) {
+                *v += p;
+            }
         }
         Ok(())
     }
@@ -136,10 +150,7 @@ impl CondState {
     /// condition encoder), false when only the time row did.
     fn step(&mut self, path: &FCondPath, pool: &Pool, t: f32, s: &mut Scratch) -> bool {
         let n = path.n;
-        time_embedding(&path.freqs, t, &mut self.tokens[..n]);
-        for (v, p) in self.tokens[..n].iter_mut().zip(&path.pos) {
-            *v += p;
-        }
+        path.time_token(t, &mut self.tokens[..n]);
         if path.obs_rows_constant() {
             self.memory[..n].copy_from_slice(&self.tokens[..n]);
             path.encode(pool, &mut self.memory, 1, s);
@@ -176,6 +187,32 @@ struct Common {
 }
 
 impl Common {
+    /// Sizes from `pos_emb` (1, horizon, n); the output width from the head.
+    fn new(
+        input_emb: &crate::nn::Linear,
+        pos_emb: &candle_core::Tensor,
+        mask: Option<&candle_core::Tensor>,
+        mem_mask: Option<&candle_core::Tensor>,
+        head: &crate::nn::Linear,
+    ) -> Result<Self> {
+        let (_, horizon, n) = pos_emb.dims3()?;
+        Ok(Self {
+            input_emb: FLinear::from(input_emb)?,
+            pos: values(pos_emb)?,
+            mask: mask.map(values).transpose()?,
+            mem_mask: mem_mask.map(values).transpose()?,
+            horizon,
+            n,
+            out_dim: head.weight.dim(0)?,
+        })
+    }
+
+    /// Scratch buffers for the action tokens and `cond_rows` condition tokens.
+    fn scratch(&self, cond_rows: usize) -> Scratch {
+        let rows = self.horizon.max(cond_rows);
+        Scratch::new(rows, self.n, 4 * self.n, rows)
+    }
+
     fn embed(&self, pool: &Pool, x_in: &[f32], x: &mut [f32]) -> Result<()> {
         let need = self.horizon * self.input_emb.n_in;
         if x_in.len() != need {
@@ -194,10 +231,6 @@ impl Common {
     }
 }
 
-fn opt_values(t: Option<&candle_core::Tensor>) -> Result<Option<Vec<f32>>> {
-    t.map(values).transpose()
-}
-
 /// Fast DP-Transformer (encoder-decoder form).
 pub struct FastDpTransformer {
     common: Common,
@@ -214,23 +247,11 @@ impl FastDpTransformer {
         let Some((cond, decoder, mem_mask)) = m.encoder_decoder() else {
             return Ok(None);
         };
-        let (h, n) = (m.pos_emb.dim(1)?, m.pos_emb.dim(2)?);
-        let rows = cond.cond_pos_emb.dim(1)?;
-        let cond_dim = match &cond.cond_obs_emb {
-            Some(l) => l.weight.dim(1)?,
-            None => 0,
-        };
+        let common = Common::new(&m.input_emb, &m.pos_emb, m.mask.as_ref(), mem_mask, &m.head)?;
+        let n = common.n;
         Ok(Some(Self {
-            common: Common {
-                input_emb: FLinear::from(&m.input_emb)?,
-                pos: values(&m.pos_emb)?,
-                mask: opt_values(m.mask.as_ref())?,
-                mem_mask: opt_values(mem_mask)?,
-                horizon: h,
-                n,
-                out_dim: m.head.weight.dim(0)?,
-            },
-            cond: FCondPath::from(cond, n, rows, cond_dim)?,
+            common,
+            cond: FCondPath::from(cond)?,
             layers: decoder
                 .iter()
                 .map(|l| FDecoderLayer::from(l, n))
@@ -240,16 +261,6 @@ impl FastDpTransformer {
             pool: Pool::new(threads),
         }))
     }
-}
-
-fn scratch_for(common: &Common, rows: usize, hidden: usize) -> Scratch {
-    let r = common.horizon.max(rows);
-    Scratch::new(
-        r,
-        common.n,
-        hidden.max(4 * common.n),
-        common.horizon.max(rows),
-    )
 }
 
 struct DpTransformerSession<'a> {
@@ -263,7 +274,7 @@ struct DpTransformerSession<'a> {
 impl FastModel for FastDpTransformer {
     fn session<'a>(&'a self, cond: Option<&[f32]>) -> Result<Box<dyn FastSession + 'a>> {
         let c = &self.common;
-        let mut s = scratch_for(c, self.cond.rows, 4 * c.n);
+        let mut s = c.scratch(self.cond.rows);
         let state = CondState::start(&self.cond, &self.pool, cond, &mut s)?;
         let kv = self
             .layers
@@ -412,22 +423,17 @@ pub struct FastMtdp {
 
 impl FastMtdp {
     pub fn from(m: &Mtdp, threads: usize) -> Result<Self> {
-        let (h, n) = (m.pos_emb.dim(1)?, m.pos_emb.dim(2)?);
-        let cond_dim = match &m.cond.cond_obs_emb {
-            Some(l) => l.weight.dim(1)?,
-            None => 0,
-        };
+        let common = Common::new(
+            &m.input_emb,
+            &m.pos_emb,
+            m.mask.as_ref(),
+            m.memory_mask.as_ref(),
+            &m.final_layer.head,
+        )?;
+        let n = common.n;
         Ok(Self {
-            common: Common {
-                input_emb: FLinear::from(&m.input_emb)?,
-                pos: values(&m.pos_emb)?,
-                mask: opt_values(m.mask.as_ref())?,
-                mem_mask: opt_values(m.memory_mask.as_ref())?,
-                horizon: h,
-                n,
-                out_dim: m.final_layer.head.weight.dim(0)?,
-            },
-            cond: FCondPath::from(&m.cond, n, m.t_cond, cond_dim)?,
+            common,
+            cond: FCondPath::from(&m.cond)?,
             cond_proj: FLinear::from(&m.cond_proj)?,
             blocks: mod_blocks(&m.blocks, n)?,
             fin: FFinal::from(&m.final_layer)?,
@@ -450,7 +456,7 @@ struct MtdpSession<'a> {
 impl FastModel for FastMtdp {
     fn session<'a>(&'a self, cond: Option<&[f32]>) -> Result<Box<dyn FastSession + 'a>> {
         let c = &self.common;
-        let mut s = scratch_for(c, self.cond.rows, 4 * c.n);
+        let mut s = c.scratch(self.cond.rows);
         let state = CondState::start(&self.cond, &self.pool, cond, &mut s)?;
         let kv = self
             .blocks
@@ -528,17 +534,10 @@ pub struct FastDit {
 
 impl FastDit {
     pub fn from(m: &DpDit, threads: usize) -> Result<Self> {
-        let (h, n) = (m.pos_emb.dim(1)?, m.pos_emb.dim(2)?);
+        let common = Common::new(&m.input_emb, &m.pos_emb, None, None, &m.final_layer.head)?;
+        let n = common.n;
         Ok(Self {
-            common: Common {
-                input_emb: FLinear::from(&m.input_emb)?,
-                pos: values(&m.pos_emb)?,
-                mask: None,
-                mem_mask: None,
-                horizon: h,
-                n,
-                out_dim: m.final_layer.head.weight.dim(0)?,
-            },
+            common,
             freqs: values(&m.time_freq.freqs)?,
             t0: FLinear::from(&m.t_mlp0)?,
             t2: FLinear::from(&m.t_mlp2)?,
@@ -589,7 +588,7 @@ impl FastModel for FastDit {
             silu_c: vec![0.0; c.n],
             x: vec![0.0; c.horizon * c.n],
             mods: vec![0.0; width.max(2 * c.n)],
-            s: scratch_for(c, c.horizon, 4 * c.n),
+            s: c.scratch(0),
         }))
     }
 

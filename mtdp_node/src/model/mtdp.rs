@@ -127,7 +127,7 @@ pub struct Mtdp {
     pub(crate) final_layer: ModulatedHead,
     pub(crate) mask: Option<Tensor>,
     pub(crate) memory_mask: Option<Tensor>,
-    pub(crate) t_cond: usize,
+    t_cond: usize,
     p_drop_emb: f64,
 }
 

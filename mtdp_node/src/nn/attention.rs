@@ -9,11 +9,11 @@ use crate::Result;
 
 #[derive(Clone, Debug)]
 pub struct MultiheadAttention {
-    pub(crate) w_q: Tensor,
-    pub(crate) w_kv: Tensor,
+    w_q: Tensor,
+    w_kv: Tensor,
     pub(crate) w_qkv: Tensor,
-    pub(crate) b_q: Tensor,
-    pub(crate) b_kv: Tensor,
+    b_q: Tensor,
+    b_kv: Tensor,
     pub(crate) b_qkv: Tensor,
     pub(crate) out_proj: Linear,
     pub(crate) n_head: usize,
