@@ -25,6 +25,8 @@ pub struct BenchReport {
     pub threads: usize,
     /// Whether the batch-1 fast path ran (false: the candle modules; `MTDP_FAST=0`).
     pub fast_path: bool,
+    /// How the fast path stores its weights (`f32` or `f16`; `f32` for the candle modules).
+    pub weights: String,
     pub forward_ms_median: f64,
     pub forward_ms_p90: f64,
     pub chunk_ms_median: f64,
@@ -232,6 +234,10 @@ pub fn run(
         runs,
         threads: fast.map_or_else(candle_core::utils::get_num_threads, |f| f.threads()),
         fast_path: fast.is_some(),
+        weights: policy
+            .fast_options()
+            .map_or("f32", |o| o.weights.name())
+            .to_string(),
         forward_ms_median: fwd_med,
         forward_ms_p90: percentile(&mut fwd, 0.9),
         chunk_ms_median: percentile(&mut chunk, 0.5),

@@ -63,6 +63,8 @@ pub struct Policy {
     device: Device,
     /// The batch-1 fast copy of the network ([`crate::fast`]); set on inference policies.
     fast: Option<Box<dyn FastModel>>,
+    /// How `fast` was built.
+    fast_opts: Option<crate::fast::FastOptions>,
 }
 
 /// Standard-normal tensor of `shape` drawn from `rng` (reproducible for a seed).
@@ -114,6 +116,7 @@ impl Policy {
             schedule,
             device,
             fast: None,
+            fast_opts: None,
         })
     }
 
@@ -192,22 +195,34 @@ impl Policy {
     }
 
     /// Copies the network into the batch-1 fast path ([`crate::fast`]) used by
-    /// [`Self::sample_actions`] at batch 1, split across `threads` (default:
-    /// [`crate::fast::default_threads`]). Returns whether the family has one; does nothing when `MTDP_FAST=0`. Only for
-    /// policies whose weights no longer change: a trainable policy keeps the candle path.
-    pub fn enable_fast_path(&mut self, threads: Option<usize>) -> Result<bool> {
+    /// [`Self::sample_actions`] at batch 1, built as `opts` says (default:
+    /// [`crate::fast::FastOptions::from_env`]). Returns whether the network has one; does
+    /// nothing when `MTDP_FAST=0`. Only for policies whose weights no longer change: a trainable
+    /// policy keeps the candle path.
+    pub fn enable_fast_path(&mut self, opts: Option<crate::fast::FastOptions>) -> Result<bool> {
         if !crate::fast::enabled() {
             self.fast = None;
             return Ok(false);
         }
-        let threads = threads.unwrap_or_else(crate::fast::default_threads);
-        self.fast = self.model.fast(threads.max(1))?;
+        let opts = match opts {
+            Some(o) => o,
+            None => crate::fast::FastOptions::from_env()?,
+        };
+        let opts = opts.with_threads(opts.threads);
+        self.fast = self.model.fast(&opts)?;
+        self.fast_opts = self.fast.as_ref().map(|_| opts);
         Ok(self.fast.is_some())
     }
 
     /// Drops the fast copy: every forward goes through the candle modules.
     pub fn disable_fast_path(&mut self) {
         self.fast = None;
+        self.fast_opts = None;
+    }
+
+    /// How the fast copy was built (None without one).
+    pub fn fast_options(&self) -> Option<crate::fast::FastOptions> {
+        self.fast_opts
     }
 
     /// The fast copy of the network, when enabled.

@@ -1,13 +1,16 @@
 //! The batch-1 fast path (`mtdp::fast`) computes what the candle modules compute: every
-//! transformer family and variant, causal or not, MLP or transformer condition encoder, with
-//! every weight random (so that zero-initialised gates and projections do not hide mistakes),
-//! on one forward and on whole DDPM / DDIM chunks, with one and with two threads.
+//! family and variant (the transformers causal or not, with an MLP or a transformer condition
+//! encoder; the UNets with FiLM scale + bias or bias only), with every weight random (so that
+//! zero-initialised gates and projections do not hide mistakes), on one forward and on whole
+//! DDPM / DDIM chunks, with one and with two threads; and half-precision weights stay within
+//! their stated error.
 
 use std::collections::BTreeMap;
 
 use candle_core::{Device, Tensor};
 use mtdp::config::PolicyConfig;
 use mtdp::diffusion::{SamplerKind, SamplerSpec, TimestepSpacing};
+use mtdp::fast::{FastOptions, WeightPrecision};
 use mtdp::model::ModelConfig;
 use mtdp::normalizer::{Affine, LinearNormalizer};
 use mtdp::policy::{randn, Policy, PredictOptions};
@@ -21,6 +24,14 @@ fn max_abs(a: &[f32], b: &[f32]) -> f32 {
 
 /// A policy of `cfg` with every weight drawn from N(0, 0.1^2) (biases included).
 fn random_policy(cfg: PolicyConfig, seed: u64, threads: usize) -> Policy {
+    random_policy_with(cfg, seed, fast_opts(threads, WeightPrecision::F32))
+}
+
+fn fast_opts(threads: usize, weights: WeightPrecision) -> FastOptions {
+    FastOptions { threads, weights }
+}
+
+fn random_policy_with(cfg: PolicyConfig, seed: u64, fast: FastOptions) -> Policy {
     let dev = Device::Cpu;
     let mut norm = LinearNormalizer::default();
     norm.insert("action", Affine::identity(cfg.action_dim, &dev).unwrap());
@@ -36,7 +47,7 @@ fn random_policy(cfg: PolicyConfig, seed: u64, threads: usize) -> Policy {
         weights.insert(name, r);
     }
     let mut policy = Policy::from_tensors(cfg, weights, norm, &dev).unwrap();
-    assert!(policy.enable_fast_path(Some(threads)).unwrap());
+    assert!(policy.enable_fast_path(Some(fast)).unwrap());
     policy
 }
 
@@ -49,6 +60,8 @@ fn configs() -> Vec<(String, PolicyConfig)> {
         "mtdp:dit_self_attention",
         "mtdp:dit_cross_attention",
         "dp_dit",
+        "dp_unet",
+        "mudp",
     ] {
         let cfg = mtdp::presets::policy_config("tiny", model).unwrap();
         out.push((model.to_string(), cfg.clone()));
@@ -62,6 +75,23 @@ fn configs() -> Vec<(String, PolicyConfig)> {
                 c.causal_attn = false;
                 c.n_cond_layers = 2;
             }
+            ModelConfig::DpUnet(c) => {
+                c.cond_predict_scale = false;
+                out.push((format!("{model} (FiLM bias only)"), nc));
+                // three levels (two down- and two up-samplings) and the paper's kernel 5
+                let mut deep = cfg.clone();
+                if let ModelConfig::DpUnet(c) = &mut deep.model {
+                    c.down_dims = vec![8, 16, 32];
+                    c.kernel_size = 5;
+                }
+                out.push((format!("{model} (3 levels, kernel 5)"), deep));
+                continue;
+            }
+            ModelConfig::Mudp(c) => {
+                c.unet.cond_predict_scale = false;
+                out.push((format!("{model} (FiLM bias only)"), nc));
+                continue;
+            }
             _ => continue,
         }
         out.push((format!("{model} (non-causal, 2 encoder layers)"), nc));
@@ -70,7 +100,7 @@ fn configs() -> Vec<(String, PolicyConfig)> {
 }
 
 #[test]
-fn fast_forward_matches_candle_for_every_transformer_family() {
+fn fast_forward_matches_candle_for_every_family() {
     let dev = Device::Cpu;
     for (name, cfg) in configs() {
         for threads in [1, 2] {
@@ -126,7 +156,9 @@ fn fast_chunks_match_candle_chunks() {
             let fast = policy.sample_actions(&cond, &opts).unwrap().action_pred;
             policy.disable_fast_path();
             let slow = policy.sample_actions(&cond, &opts).unwrap().action_pred;
-            assert!(policy.enable_fast_path(Some(2)).unwrap());
+            assert!(policy
+                .enable_fast_path(Some(fast_opts(2, WeightPrecision::F32)))
+                .unwrap());
             let a = fast.flatten_all().unwrap().to_vec1::<f32>().unwrap();
             let b = slow.flatten_all().unwrap().to_vec1::<f32>().unwrap();
             let err = max_abs(&a, &b);
@@ -155,4 +187,73 @@ fn fast_session_rejects_wrong_sizes() {
         .forward(&[0.0; 5], 10.0, &mut out)
         .expect_err("short sample must fail");
     assert!(err.to_string().contains("sample has 5 values"), "{err}");
+}
+
+/// Half-precision weights: each weight is rounded to 11 significant bits, so a forward is
+/// within a few 1e-3 of the f32 result (relative to the output scale), and a whole DDIM chunk,
+/// which clips and rescales at every step, stays within 1e-2 of it.
+#[test]
+fn half_precision_weights_stay_close() {
+    let dev = Device::Cpu;
+    for model in ["dp_transformer", "mtdp", "dp_unet", "mudp"] {
+        let cfg = mtdp::presets::policy_config("tiny", model).unwrap();
+        let mut policy = random_policy_with(cfg.clone(), 21, fast_opts(2, WeightPrecision::F16));
+        let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(4);
+        let cond = randn(&mut rng, &[1, cfg.n_obs_steps, cfg.obs.feature_dim()], &dev).unwrap();
+        let cond_v = cond.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let x = randn(&mut rng, &[1, cfg.horizon, cfg.action_dim], &dev).unwrap();
+        let t = Tensor::new(&[40f32], &dev).unwrap();
+        let want = policy.model().forward(&x, &t, Some(&cond)).unwrap();
+        let want = want.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let mut got = vec![0f32; want.len()];
+        let xv = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let fast = policy.fast_model().unwrap();
+        fast.session(Some(&cond_v))
+            .unwrap()
+            .forward(&xv, 40.0, &mut got)
+            .unwrap();
+        let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
+        let err = max_abs(&got, &want);
+        assert!(
+            err <= 5e-3 * scale,
+            "{model}: f16 forward error {err} (scale {scale})"
+        );
+        assert!(
+            err > 0.0,
+            "{model}: f16 weights gave the f32 result exactly: not in use?"
+        );
+        let po = PredictOptions {
+            sampler: Some(SamplerSpec {
+                kind: SamplerKind::Ddim,
+                num_inference_steps: 10,
+                timestep_spacing: TimestepSpacing::Leading,
+                eta: 0.0,
+            }),
+            seed: 3,
+            init_noise: None,
+        };
+        let a = policy.sample_actions(&cond, &po).unwrap().action_pred;
+        policy.disable_fast_path();
+        let b = policy.sample_actions(&cond, &po).unwrap().action_pred;
+        let err = max_abs(
+            &a.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            &b.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        );
+        assert!(err <= 1e-2, "{model}: f16 DDIM 10 chunk differs by {err}");
+    }
+}
+
+#[test]
+fn unet_session_rejects_a_horizon_it_cannot_halve() {
+    let cfg = mtdp::presets::policy_config("tiny", "dp_unet").unwrap();
+    let policy = random_policy(cfg.clone(), 1, 1);
+    let fast = policy.fast_model().unwrap();
+    let cond = vec![0.0; cfg.n_obs_steps * cfg.obs.feature_dim()];
+    let mut s = fast.session(Some(&cond)).unwrap();
+    let bad = vec![0.0; (cfg.horizon - 1) * cfg.action_dim];
+    let mut out = vec![0.0; bad.len()];
+    let err = s
+        .forward(&bad, 10.0, &mut out)
+        .expect_err("odd horizon must fail");
+    assert!(err.to_string().contains("divisible by"), "{err}");
 }

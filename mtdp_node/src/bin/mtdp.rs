@@ -111,6 +111,9 @@ struct BenchArgs {
     /// Print one JSON object.
     #[arg(long)]
     json: bool,
+    /// Weight storage of the fast path: f32 (default; or MTDP_WEIGHTS) or f16.
+    #[arg(long)]
+    weights: Option<String>,
 }
 
 #[derive(clap::Args, Clone)]
@@ -384,7 +387,7 @@ fn predict(
 
 fn bench(a: &BenchArgs) -> Result<()> {
     let dev = Device::Cpu;
-    let (policy, name, params) = match (&a.checkpoint, &a.model) {
+    let (mut policy, name, params) = match (&a.checkpoint, &a.model) {
         (Some(path), _) => {
             let ck = Checkpoint::load(path, &dev)?;
             let params = ck
@@ -424,6 +427,11 @@ fn bench(a: &BenchArgs) -> Result<()> {
             bail!("give --model <family[:variant]> (with --preset) or --checkpoint <file>")
         }
     };
+    if let Some(w) = &a.weights {
+        let mut opts = mtdp::fast::FastOptions::from_env()?;
+        opts.weights = w.parse().context("--weights")?;
+        policy.enable_fast_path(Some(opts))?;
+    }
     let spec = a.sampler.resolve(&policy.config().sampler)?;
     let mut r = mtdp::bench::run(&policy, &name, &spec, a.runs, a.warmup)?;
     r.params = params;

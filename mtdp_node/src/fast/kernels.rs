@@ -1,189 +1,11 @@
-//! The numeric kernels of the batch-1 fast path, on plain `f32` slices (row-major).
+//! The element-wise and attention kernels of the batch-1 fast path, on plain `f32` slices
+//! (row-major). The dense layers are in [`super::packed`].
 //!
-//! The dense layer is written as dot products of an input row with weight rows, in PyTorch's
-//! `(out, in)` layout, so weights are used as stored. On x86-64 with AVX2 + FMA (detected at
-//! run time) the dense layer and GELU use intrinsics; elsewhere the portable bodies (plain Rust
-//! over fixed-size lane arrays, which LLVM vectorizes; NEON is baseline on aarch64) run.
+//! On x86-64 with AVX2 + FMA (detected at run time) GELU and Mish use intrinsics; elsewhere
+//! the portable bodies (the same polynomials in plain Rust) run.
 
 /// Lanes of the accumulators (one 256-bit register of f32).
 const L: usize = 8;
-
-/// How the inner loop multiplies and adds: fused where the CPU has FMA.
-trait MulAdd {
-    fn mul_add(a: f32, b: f32, c: f32) -> f32;
-}
-
-#[cfg_attr(not(target_arch = "aarch64"), allow(dead_code))]
-struct Fused;
-impl MulAdd for Fused {
-    #[inline(always)]
-    fn mul_add(a: f32, b: f32, c: f32) -> f32 {
-        a.mul_add(b, c)
-    }
-}
-
-struct Plain;
-impl MulAdd for Plain {
-    #[inline(always)]
-    fn mul_add(a: f32, b: f32, c: f32) -> f32 {
-        a * b + c
-    }
-}
-
-#[inline(always)]
-fn hsum(a: &[f32; L]) -> f32 {
-    ((a[0] + a[4]) + (a[1] + a[5])) + ((a[2] + a[6]) + (a[3] + a[7]))
-}
-
-/// `y[i][j] = b[j] + x[i] . w[j]` for rows `i < m` and weight rows `j` in `j0..j1`.
-/// `x` is (m, k), `w` is (n, k), `y` has row stride `ldy`.
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn linear_body<F: MulAdd>(
-    x: &[f32],
-    m: usize,
-    k: usize,
-    w: &[f32],
-    b: Option<&[f32]>,
-    y: *mut f32,
-    ldy: usize,
-    j0: usize,
-    j1: usize,
-) {
-    let kv = k / L * L;
-    let mut j = j0;
-    while j < j1 {
-        let nj = (j1 - j).min(4);
-        let wr: [&[f32]; 4] = std::array::from_fn(|r| {
-            let jj = j + r.min(nj - 1);
-            &w[jj * k..jj * k + k]
-        });
-        let mut i = 0;
-        while i < m {
-            let ni = (m - i).min(2);
-            let xr: [&[f32]; 2] = std::array::from_fn(|r| {
-                let ii = i + r.min(ni - 1);
-                &x[ii * k..ii * k + k]
-            });
-            let mut acc = [[[0f32; L]; 4]; 2];
-            let mut p = 0;
-            while p < kv {
-                let xa: [&[f32]; 2] = [&xr[0][p..p + L], &xr[1][p..p + L]];
-                for (r, wrow) in wr.iter().enumerate() {
-                    let wv = &wrow[p..p + L];
-                    for l in 0..L {
-                        acc[0][r][l] = F::mul_add(xa[0][l], wv[l], acc[0][r][l]);
-                        acc[1][r][l] = F::mul_add(xa[1][l], wv[l], acc[1][r][l]);
-                    }
-                }
-                p += L;
-            }
-            for (ri, xrow) in xr.iter().enumerate().take(ni) {
-                for (r, wrow) in wr.iter().enumerate().take(nj) {
-                    let mut s = hsum(&acc[ri][r]);
-                    for q in kv..k {
-                        s = F::mul_add(xrow[q], wrow[q], s);
-                    }
-                    if let Some(b) = b {
-                        s += b[j + r];
-                    }
-                    // SAFETY: the caller guarantees y covers m rows of ldy >= j1 columns and
-                    // that no other thread writes columns j0..j1.
-                    unsafe { *y.add((i + ri) * ldy + j + r) = s };
-                }
-            }
-            i += ni;
-        }
-        j += nj;
-    }
-}
-
-/// AVX2 + FMA form of [`linear_body`]: blocks of 4 weight rows x 2 input rows, eight 256-bit
-/// accumulators, so each weight vector loaded is used twice and each input vector four times.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn linear_avx2(
-    x: &[f32],
-    m: usize,
-    k: usize,
-    w: &[f32],
-    b: Option<&[f32]>,
-    y: *mut f32,
-    ldy: usize,
-    j0: usize,
-    j1: usize,
-) {
-    use std::arch::x86_64::*;
-    #[inline(always)]
-    unsafe fn hsum256(v: __m256) -> f32 {
-        let lo = _mm256_castps256_ps128(v);
-        let hi = _mm256_extractf128_ps(v, 1);
-        let s = _mm_add_ps(lo, hi);
-        let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
-        let s = _mm_add_ss(s, _mm_shuffle_ps(s, s, 1));
-        _mm_cvtss_f32(s)
-    }
-    let kv = k / L * L;
-    let xp = x.as_ptr();
-    let wp = w.as_ptr();
-    let mut j = j0;
-    while j < j1 {
-        let nj = (j1 - j).min(4);
-        let wrow: [*const f32; 4] = std::array::from_fn(|r| wp.add((j + r.min(nj - 1)) * k));
-        // Rows 4 and 16 ahead (clamped to this call's last row) are fetched into L1 / L2 while
-        // this block computes: batch-1 products are bound by how fast weights stream in.
-        let ahead = |d: usize, r: usize| wp.add((j + d + r).min(j1 - 1) * k);
-        let mut q = 0;
-        while q < k {
-            for r in 0..4 {
-                _mm_prefetch(ahead(4, r).add(q) as *const i8, _MM_HINT_T0);
-                _mm_prefetch(ahead(16, r).add(q) as *const i8, _MM_HINT_T1);
-            }
-            q += 16;
-        }
-        let mut i = 0;
-        while i < m {
-            let ni = (m - i).min(2);
-            let x0 = xp.add(i * k);
-            let x1 = xp.add((i + ni - 1) * k);
-            let mut a = [_mm256_setzero_ps(); 8];
-            let mut p = 0;
-            while p < kv {
-                let xa = _mm256_loadu_ps(x0.add(p));
-                let xb = _mm256_loadu_ps(x1.add(p));
-                let w0 = _mm256_loadu_ps(wrow[0].add(p));
-                let w1 = _mm256_loadu_ps(wrow[1].add(p));
-                let w2 = _mm256_loadu_ps(wrow[2].add(p));
-                let w3 = _mm256_loadu_ps(wrow[3].add(p));
-                a[0] = _mm256_fmadd_ps(xa, w0, a[0]);
-                a[1] = _mm256_fmadd_ps(xa, w1, a[1]);
-                a[2] = _mm256_fmadd_ps(xa, w2, a[2]);
-                a[3] = _mm256_fmadd_ps(xa, w3, a[3]);
-                a[4] = _mm256_fmadd_ps(xb, w0, a[4]);
-                a[5] = _mm256_fmadd_ps(xb, w1, a[5]);
-                a[6] = _mm256_fmadd_ps(xb, w2, a[6]);
-                a[7] = _mm256_fmadd_ps(xb, w3, a[7]);
-                p += L;
-            }
-            for ri in 0..ni {
-                let xr = if ri == 0 { x0 } else { x1 };
-                for r in 0..nj {
-                    let mut s = hsum256(a[ri * 4 + r]);
-                    for q in kv..k {
-                        s = (*xr.add(q)).mul_add(*wrow[r].add(q), s);
-                    }
-                    if let Some(b) = b {
-                        s += b[j + r];
-                    }
-                    *y.add((i + ri) * ldy + j + r) = s;
-                }
-            }
-            i += ni;
-        }
-        j += nj;
-    }
-}
 
 /// Whether this CPU runs the AVX2 + FMA kernels (checked once).
 pub fn has_avx2_fma() -> bool {
@@ -201,42 +23,9 @@ pub fn has_avx2_fma() -> bool {
 /// A raw output pointer that several threads write disjoint parts of.
 #[derive(Clone, Copy)]
 pub(crate) struct OutPtr(pub *mut f32);
-// SAFETY: only used by `linear_cols`, whose callers give each thread its own columns.
+// SAFETY: only used by the dense layers, whose callers give each thread its own columns.
 unsafe impl Send for OutPtr {}
 unsafe impl Sync for OutPtr {}
-
-/// Columns `j0..j1` of `y = x w^T + b` (see [`linear_body`]); `y` must hold `m * ldy` values.
-///
-/// # Safety
-/// `y` must point to `m * ldy` writable floats, `j1 <= ldy`, `x.len() >= m * k`,
-/// `w.len() >= j1 * k`, and no other thread may access columns `j0..j1` of `y` meanwhile.
-#[allow(clippy::too_many_arguments)]
-pub(crate) unsafe fn linear_cols(
-    x: &[f32],
-    m: usize,
-    k: usize,
-    w: &[f32],
-    b: Option<&[f32]>,
-    y: OutPtr,
-    ldy: usize,
-    j0: usize,
-    j1: usize,
-) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if has_avx2_fma() {
-            return linear_avx2(x, m, k, w, b, y.0, ldy, j0, j1);
-        }
-    }
-    #[cfg(target_arch = "aarch64")]
-    {
-        linear_body::<Fused>(x, m, k, w, b, y.0, ldy, j0, j1)
-    }
-    #[cfg(not(target_arch = "aarch64"))]
-    {
-        linear_body::<Plain>(x, m, k, w, b, y.0, ldy, j0, j1)
-    }
-}
 
 /// LayerNorm of each of the `m` rows of `x` (width `n`) into `y`; affine when `w`/`b` given.
 pub fn layer_norm(
@@ -384,11 +173,36 @@ fn erf_f32(x: f32) -> f32 {
     r.copysign(x)
 }
 
-/// Mish, `x * tanh(softplus(x))`, in place.
+/// Mish, `x * tanh(softplus(x))`, in place, with one polynomial `exp` per value:
+/// with `u = exp(-|x|)`, `tanh(softplus(x))` is `(1 + 2u) / (1 + 2u + 2u^2)` for `x > 0` and
+/// `u (u + 2) / (u (u + 2) + 2)` otherwise (both exact rewrites, no overflow, no cancellation).
 pub fn mish(x: &mut [f32]) {
-    for v in x {
-        let sp = if *v > 20.0 { *v } else { v.exp().ln_1p() };
-        *v *= sp.tanh();
+    #[cfg(target_arch = "x86_64")]
+    {
+        if has_avx2_fma() {
+            // SAFETY: the CPU has AVX2 and FMA (checked).
+            return unsafe { mish_avx2(x) };
+        }
+    }
+    mish_body(x)
+}
+
+/// [`mish_body`] compiled for AVX2 + FMA (LLVM vectorizes it eight lanes wide).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn mish_avx2(x: &mut [f32]) {
+    mish_body(x)
+}
+
+#[inline(always)]
+fn mish_body(x: &mut [f32]) {
+    for v in x.iter_mut() {
+        let a = *v;
+        let u = exp_neg(-a.abs());
+        let pos = (1.0 + 2.0 * u) / (1.0 + 2.0 * u + 2.0 * u * u);
+        let n = u * (u + 2.0);
+        let neg = n / (n + 2.0);
+        *v = a * if a > 0.0 { pos } else { neg };
     }
 }
 
@@ -472,45 +286,21 @@ pub fn attention(
 mod tests {
     use super::*;
 
-    fn lin_ref(x: &[f32], m: usize, k: usize, w: &[f32], n: usize, b: &[f32]) -> Vec<f32> {
-        let mut y = vec![0f32; m * n];
-        for i in 0..m {
-            for j in 0..n {
-                let mut s = b[j] as f64;
-                for p in 0..k {
-                    s += x[i * k + p] as f64 * w[j * k + p] as f64;
-                }
-                y[i * n + j] = s as f32;
-            }
-        }
-        y
-    }
-
     #[test]
-    fn linear_matches_reference_for_ragged_sizes() {
-        for &(m, k, n) in &[(1, 3, 1), (3, 17, 5), (10, 256, 768), (2, 66, 9), (5, 8, 4)] {
-            let x: Vec<f32> = (0..m * k)
-                .map(|i| ((i * 7 % 13) as f32 - 6.0) / 7.0)
-                .collect();
-            let w: Vec<f32> = (0..n * k)
-                .map(|i| ((i * 5 % 11) as f32 - 5.0) / 9.0)
-                .collect();
-            let b: Vec<f32> = (0..n).map(|i| i as f32 * 0.1).collect();
-            let r = lin_ref(&x, m, k, &w, n, &b);
-            // the dispatched kernel (AVX2 here) and the portable body, which other CPUs run
-            let mut y = vec![f32::NAN; m * n];
-            // SAFETY: y holds m * n floats, single thread.
-            unsafe { linear_cols(&x, m, k, &w, Some(&b), OutPtr(y.as_mut_ptr()), n, 0, n) };
-            let mut y_portable = vec![f32::NAN; m * n];
-            linear_body::<Plain>(&x, m, k, &w, Some(&b), y_portable.as_mut_ptr(), n, 0, n);
-            for (name, y) in [("dispatched", &y), ("portable", &y_portable)] {
-                for (a, b) in y.iter().zip(&r) {
-                    assert!(
-                        (a - b).abs() <= 1e-4 * b.abs().max(1.0),
-                        "{name} {m}x{k}x{n}: {a} vs {b}"
-                    );
-                }
-            }
+    fn mish_matches_its_definition() {
+        let xs: Vec<f32> = (-4000..=4000)
+            .map(|i| i as f32 * 0.01)
+            .chain([-200.0, 95.0])
+            .collect();
+        let mut y = xs.clone();
+        mish(&mut y);
+        for (x, y) in xs.iter().zip(&y) {
+            let x64 = *x as f64;
+            let want = x64 * (x64.exp().ln_1p()).tanh();
+            assert!(
+                (*y as f64 - want).abs() <= 1e-6 * want.abs().max(1e-3),
+                "mish({x}) = {y}, want {want}"
+            );
         }
     }
 
@@ -575,35 +365,73 @@ mod tests {
 #[cfg(test)]
 mod speed {
     use super::*;
+    use crate::fast::packed::{self, Isa, Panels};
 
-    /// GFLOP/s and GB/s of weights of `reps` products (m, k) x (n, k)^T.
-    fn time_linear(m: usize, k: usize, n: usize, reps: usize) -> (f64, f64) {
+    /// GFLOP/s and GB/s of `reps` products (m, k) x (n, k)^T, each with its own weights.
+    fn time_linear(isa: Isa, m: usize, k: usize, n: usize, reps: usize, half: bool) -> (f64, f64) {
         let x = vec![0.5f32; m * k];
         let w = vec![0.25f32; n * k];
+        let w32: Vec<_> = (0..reps).map(|_| packed::pack::<f32>(&w, n, k)).collect();
+        let w16: Vec<_> = (0..reps)
+            .map(|_| packed::pack::<half::f16>(&w, n, k))
+            .collect();
         let mut y = vec![0f32; m * n];
         let t = std::time::Instant::now();
-        for _ in 0..reps {
+        for r in 0..reps {
+            let panels = if half {
+                Panels::F16(&w16[r])
+            } else {
+                Panels::F32(&w32[r])
+            };
             // SAFETY: y holds m * n floats, single thread.
-            unsafe { linear_cols(&x, m, k, &w, None, OutPtr(y.as_mut_ptr()), n, 0, n) };
+            unsafe {
+                packed::linear(
+                    isa,
+                    &x,
+                    m,
+                    k,
+                    panels,
+                    None,
+                    OutPtr(y.as_mut_ptr()),
+                    n,
+                    0,
+                    0,
+                    n,
+                )
+            };
         }
         let s = t.elapsed().as_secs_f64();
+        let bytes = if half { 2 } else { 4 };
         (
             2.0 * (m * k * n * reps) as f64 / s / 1e9,
-            (n * k * 4 * reps) as f64 / s / 1e9,
+            (n * k * bytes * reps) as f64 / s / 1e9,
         )
     }
 
     /// `cargo test --release -p mtdp_node --lib fast::kernels::speed -- --ignored --nocapture`
+    /// (`MTDP_ISA=avx2` or `portable` for the other kernels).
     #[test]
     #[ignore]
     fn kernel_speed() {
-        let (g, _) = time_linear(10, 256, 1024, 2000);
-        println!(
-            "linear 10x256x1024: {g:.1} GFLOP/s (avx2 {})",
-            has_avx2_fma()
-        );
-        let (g, bw) = time_linear(10, 256, 36 * 1024, 50);
-        println!("linear 10x256x36864 (36 MiB of weights): {g:.1} GFLOP/s, {bw:.1} GB/s");
+        let isa = Isa::detect();
+        println!("dense-layer kernel: {isa:?}");
+        // the transformer's shapes (weights in cache / 36 MiB), then the UNet's at batch 1
+        // (256 MiB of f32 weights streamed, far past the caches), one thread
+        for (m, k, n, reps) in [
+            (10, 256, 1024, 2000),
+            (10, 256, 36 * 1024, 50),
+            (16, 2560, 512, 50),
+            (8, 5120, 1024, 12),
+            (4, 10240, 2048, 3),
+        ] {
+            for half in [false, true] {
+                let (g, bw) = time_linear(isa, m, k, n, reps, half);
+                println!(
+                    "linear {m}x{k}x{n} {}: {g:.1} GFLOP/s, {bw:.1} GB/s of weights",
+                    if half { "f16" } else { "f32" }
+                );
+            }
+        }
         let src: Vec<f32> = (0..10 * 1024)
             .map(|i| (i % 97) as f32 * 0.05 - 2.0)
             .collect();
@@ -615,6 +443,15 @@ mod speed {
         }
         println!(
             "gelu 10x1024: {:.1} us",
+            t.elapsed().as_secs_f64() / 200.0 * 1e6
+        );
+        let t = std::time::Instant::now();
+        for _ in 0..200 {
+            h.copy_from_slice(&src);
+            mish(&mut h);
+        }
+        println!(
+            "mish 10x1024: {:.1} us",
             t.elapsed().as_secs_f64() / 200.0 * 1e6
         );
     }

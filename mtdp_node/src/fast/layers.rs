@@ -3,8 +3,11 @@
 
 use candle_core::Tensor;
 
+use super::buffer::WeightBuf;
 use super::kernels::{self, OutPtr};
+use super::packed;
 use super::pool::{split, Pool};
+use super::WeightPrecision;
 use crate::nn::attention::MultiheadAttention;
 use crate::nn::modulation::{AdaLnZero, ModulatedBlock};
 use crate::nn::transformer::{DecoderLayer, EncoderLayer, FeedForward};
@@ -17,27 +20,49 @@ pub(crate) fn values(t: &Tensor) -> Result<Vec<f32>> {
         .to_vec1::<f32>()?)
 }
 
-/// A dense layer, `y = x W^T + b`, W in PyTorch's (out, in) layout.
+/// The weight matrix of a dense layer, packed into panels ([`packed`]), in full or half
+/// precision.
+pub(crate) enum Weights {
+    F32(WeightBuf<f32>),
+    /// IEEE half precision; products and sums stay in f32.
+    F16(WeightBuf<half::f16>),
+}
+
+impl Weights {
+    fn panels(&self) -> packed::Panels<'_> {
+        match self {
+            Self::F32(w) => packed::Panels::F32(w),
+            Self::F16(w) => packed::Panels::F16(w),
+        }
+    }
+}
+
+/// A dense layer, `y = x W^T + b`, W given in PyTorch's (out, in) layout.
 pub(crate) struct FLinear {
-    pub w: Vec<f32>,
+    pub w: Weights,
     pub b: Option<Vec<f32>>,
     pub n_in: usize,
     pub n_out: usize,
 }
 
 impl FLinear {
-    pub fn new(w: &Tensor, b: Option<&Tensor>) -> Result<Self> {
+    /// Packs `w` (out, in) in precision `p` and copies `b` (biases stay f32).
+    pub fn new(w: &Tensor, b: Option<&Tensor>, p: WeightPrecision) -> Result<Self> {
         let (n_out, n_in) = w.dims2()?;
+        let v = values(w)?;
         Ok(Self {
-            w: values(w)?,
+            w: match p {
+                WeightPrecision::F32 => Weights::F32(packed::pack(&v, n_out, n_in)),
+                WeightPrecision::F16 => Weights::F16(packed::pack(&v, n_out, n_in)),
+            },
             b: b.map(values).transpose()?,
             n_in,
             n_out,
         })
     }
 
-    pub fn from(l: &Linear) -> Result<Self> {
-        Self::new(&l.weight, l.bias.as_ref())
+    pub fn from(l: &Linear, p: WeightPrecision) -> Result<Self> {
+        Self::new(&l.weight, l.bias.as_ref(), p)
     }
 
     /// `y` (m, n_out) from `x` (m, n_in); output columns split across the pool.
@@ -58,20 +83,37 @@ impl FLinear {
     ) {
         let (k, n) = (self.n_in, outs.len());
         assert!(outs.end <= self.n_out && x.len() >= m * k && y.len() >= m * n);
-        let w = &self.w[outs.start * k..outs.end * k];
-        let b = self.b.as_deref().map(|b| &b[outs.clone()]);
+        let w = self.w.panels();
+        let b = self.b.as_deref();
         let out = OutPtr(y.as_mut_ptr());
-        // Two parts per thread, so that a thread that starts late is made up for.
+        let isa = packed::Isa::detect();
+        // Parts of whole panel pairs; two per thread, so that a thread that starts late is
+        // made up for.
+        let unit = 2 * packed::NR;
         let parts = if m * k * n < 32 * 1024 || pool.threads() == 1 {
             1
         } else {
-            (2 * pool.threads()).min(n.div_ceil(8))
+            (2 * pool.threads()).min(n.div_ceil(unit))
         };
         let work = |part: usize| {
-            let (a, b_end) = split(n, parts, part, 8);
+            let (a, b_end) = split(n, parts, part, unit);
             if a < b_end {
                 // SAFETY: sizes checked above; each part writes only its own columns.
-                unsafe { kernels::linear_cols(x, m, k, w, b, out, n, a, b_end) };
+                unsafe {
+                    packed::linear(
+                        isa,
+                        x,
+                        m,
+                        k,
+                        w,
+                        b,
+                        out,
+                        n,
+                        outs.start,
+                        outs.start + a,
+                        outs.start + b_end,
+                    )
+                };
             }
         };
         pool.run(parts, &work);
@@ -163,10 +205,10 @@ pub(crate) struct FMha {
 }
 
 impl FMha {
-    pub fn from(a: &MultiheadAttention) -> Result<Self> {
+    pub fn from(a: &MultiheadAttention, p: WeightPrecision) -> Result<Self> {
         Ok(Self {
-            in_proj: FLinear::new(&a.w_qkv, Some(&a.b_qkv))?,
-            out: FLinear::from(&a.out_proj)?,
+            in_proj: FLinear::new(&a.w_qkv, Some(&a.b_qkv), p)?,
+            out: FLinear::from(&a.out_proj, p)?,
             n_head: a.n_head,
             e: a.embed_dim,
         })
@@ -247,10 +289,10 @@ pub(crate) struct FFeedForward {
 }
 
 impl FFeedForward {
-    pub fn from(f: &FeedForward) -> Result<Self> {
+    pub fn from(f: &FeedForward, p: WeightPrecision) -> Result<Self> {
         Ok(Self {
-            l1: FLinear::from(&f.linear1)?,
-            l2: FLinear::from(&f.linear2)?,
+            l1: FLinear::from(&f.linear1, p)?,
+            l2: FLinear::from(&f.linear2, p)?,
         })
     }
 
@@ -271,10 +313,10 @@ pub(crate) struct FEncoderLayer {
 }
 
 impl FEncoderLayer {
-    pub fn from(l: &EncoderLayer, n: usize) -> Result<Self> {
+    pub fn from(l: &EncoderLayer, n: usize, p: WeightPrecision) -> Result<Self> {
         Ok(Self {
-            sa: FMha::from(&l.self_attn)?,
-            ff: FFeedForward::from(&l.ff)?,
+            sa: FMha::from(&l.self_attn, p)?,
+            ff: FFeedForward::from(&l.ff, p)?,
             norm1: FLayerNorm::from(&l.norm1, n)?,
             norm2: FLayerNorm::from(&l.norm2, n)?,
         })
@@ -300,11 +342,11 @@ pub(crate) struct FDecoderLayer {
 }
 
 impl FDecoderLayer {
-    pub fn from(l: &DecoderLayer, n: usize) -> Result<Self> {
+    pub fn from(l: &DecoderLayer, n: usize, p: WeightPrecision) -> Result<Self> {
         Ok(Self {
-            sa: FMha::from(&l.self_attn)?,
-            ca: FMha::from(&l.multihead_attn)?,
-            ff: FFeedForward::from(&l.ff)?,
+            sa: FMha::from(&l.self_attn, p)?,
+            ca: FMha::from(&l.multihead_attn, p)?,
+            ff: FFeedForward::from(&l.ff, p)?,
             norm1: FLayerNorm::from(&l.norm1, n)?,
             norm2: FLayerNorm::from(&l.norm2, n)?,
             norm3: FLayerNorm::from(&l.norm3, n)?,
@@ -344,9 +386,9 @@ pub(crate) struct FAdaLn {
 }
 
 impl FAdaLn {
-    pub fn from(a: &AdaLnZero) -> Result<Self> {
+    pub fn from(a: &AdaLnZero, p: WeightPrecision) -> Result<Self> {
         Ok(Self {
-            lin: FLinear::from(&a.linear)?,
+            lin: FLinear::from(&a.linear, p)?,
         })
     }
 
@@ -373,21 +415,30 @@ pub(crate) struct FModBlock {
 }
 
 impl FModBlock {
-    pub fn from(b: &ModulatedBlock, n: usize) -> Result<Self> {
+    pub fn from(b: &ModulatedBlock, n: usize, p: WeightPrecision) -> Result<Self> {
         Ok(Self {
             variant: b.variant,
-            sa: b.self_attn.as_ref().map(FMha::from).transpose()?,
-            ca: b.cross_attn.as_ref().map(FMha::from).transpose()?,
-            ff: FFeedForward::from(&b.ff)?,
+            sa: b.self_attn.as_ref().map(|a| FMha::from(a, p)).transpose()?,
+            ca: b
+                .cross_attn
+                .as_ref()
+                .map(|a| FMha::from(a, p))
+                .transpose()?,
+            ff: FFeedForward::from(&b.ff, p)?,
             norm1: FLayerNorm::from(&b.norm1, n)?,
             norm2: FLayerNorm::from(&b.norm2, n)?,
             norm3: FLayerNorm::from(&b.norm3, n)?,
-            ada: FAdaLn::from(&b.ada)?,
+            ada: FAdaLn::from(&b.ada, p)?,
         })
     }
 
     pub fn cross(&self) -> Option<&FMha> {
         self.ca.as_ref()
+    }
+
+    /// Width of the feed-forward hidden layer.
+    pub fn hidden(&self) -> usize {
+        self.ff.l1.n_out
     }
 
     /// `m` holds this block's six modulation vectors (shift_a, scale_a, gate_a, shift_f,

@@ -1,4 +1,5 @@
-//! The batch-1 fast path of the transformer family (DP-Transformer, MTDP, DP-DiT).
+//! The batch-1 fast path of every family: the transformers (DP-Transformer, MTDP, DP-DiT, in
+//! [`transformer`]) and the UNets (DP-UNet, MUDP, in [`unet`]).
 //!
 //! A robot asks for one action chunk at a time: batch 1, ten to sixteen action tokens, a
 //! hundred denoising steps. At that size a tensor library spends most of its time dispatching
@@ -9,12 +10,93 @@
 //! [`transformer`]). The candle modules stay the reference: the tests require both paths to
 //! agree (`tests/fast_path.rs`), and `MTDP_FAST=0` switches the fast path off.
 
+mod buffer;
 pub mod kernels;
 mod layers;
+mod packed;
 pub mod pool;
 pub mod transformer;
+pub mod unet;
+
+use serde::{Deserialize, Serialize};
 
 use crate::Result;
+
+/// How the fast path stores the weights of its dense layers and convolutions. Products and
+/// sums are f32 either way; half precision halves the bytes each denoising step streams, which
+/// is what bounds the large UNets at batch 1.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum WeightPrecision {
+    /// The checkpoint's values, bit for bit.
+    #[default]
+    F32,
+    /// IEEE half precision (relative rounding error up to 2^-11 per weight).
+    F16,
+}
+
+impl WeightPrecision {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::F32 => "f32",
+            Self::F16 => "f16",
+        }
+    }
+}
+
+impl std::str::FromStr for WeightPrecision {
+    type Err = crate::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "f32" | "fp32" | "float32" => Ok(Self::F32),
+            "f16" | "fp16" | "float16" | "half" => Ok(Self::F16),
+            other => Err(crate::Error::config(format!(
+                "unknown weight precision {other:?}: use f32 or f16"
+            ))),
+        }
+    }
+}
+
+/// How the fast copy of a network is built.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct FastOptions {
+    /// Threads the dense layers are split across.
+    pub threads: usize,
+    pub weights: WeightPrecision,
+}
+
+impl FastOptions {
+    /// Threads from [`default_threads`]; weights from `MTDP_WEIGHTS` (`f32`, the default, or
+    /// `f16`).
+    pub fn from_env() -> Result<Self> {
+        let weights = match std::env::var("MTDP_WEIGHTS") {
+            Ok(v) if !v.trim().is_empty() => v
+                .parse()
+                .map_err(|e: crate::Error| crate::Error::config(format!("MTDP_WEIGHTS: {e}")))?,
+            _ => WeightPrecision::F32,
+        };
+        Ok(Self {
+            threads: default_threads(),
+            weights,
+        })
+    }
+
+    pub fn with_threads(self, threads: usize) -> Self {
+        Self {
+            threads: threads.max(1),
+            ..self
+        }
+    }
+}
+
+impl Default for FastOptions {
+    fn default() -> Self {
+        Self {
+            threads: default_threads(),
+            weights: WeightPrecision::F32,
+        }
+    }
+}
 
 /// A network copied for fast batch-1 inference.
 pub trait FastModel: Send + Sync {

@@ -177,7 +177,7 @@ fn worker(s: Arc<Shared>) {
                 break e;
             }
             spins = spins.wrapping_add(1);
-            if spins % 256 == 0 && idle.elapsed() > SPIN_FOR {
+            if spins.is_multiple_of(256) && idle.elapsed() > SPIN_FOR {
                 std::thread::park_timeout(Duration::from_millis(50));
             } else {
                 std::hint::spin_loop();

@@ -12,14 +12,14 @@ use super::layers::{
     values, FDecoderLayer, FEncoderLayer, FLayerNorm, FLinear, FModBlock, MemoryKv, Scratch,
 };
 use super::pool::Pool;
-use super::{FastModel, FastSession};
+use super::{FastModel, FastOptions, FastSession, WeightPrecision};
 use crate::model::dp_dit::DpDit;
 use crate::model::dp_transformer::{CondEncoder, CondPath, TransformerForDiffusion};
 use crate::model::mtdp::Mtdp;
 use crate::{Error, Result};
 
 /// The sinusoidal time embedding: `[sin(t f), cos(t f)]`.
-fn time_embedding(freqs: &[f32], t: f32, out: &mut [f32]) {
+pub(super) fn time_embedding(freqs: &[f32], t: f32, out: &mut [f32]) {
     let half = freqs.len();
     for (i, f) in freqs.iter().enumerate() {
         let a = t * f;
@@ -46,7 +46,7 @@ struct FCondPath {
 }
 
 impl FCondPath {
-    fn from(c: &CondPath) -> Result<Self> {
+    fn from(c: &CondPath, p: WeightPrecision) -> Result<Self> {
         let (_, rows, n) = c.cond_pos_emb.dims3()?;
         let cond_dim = match &c.cond_obs_emb {
             Some(l) => l.weight.dim(1)?,
@@ -54,14 +54,20 @@ impl FCondPath {
         };
         Ok(Self {
             freqs: values(&c.time_emb.freqs)?,
-            obs_emb: c.cond_obs_emb.as_ref().map(FLinear::from).transpose()?,
+            obs_emb: c
+                .cond_obs_emb
+                .as_ref()
+                .map(|l| FLinear::from(l, p))
+                .transpose()?,
             pos: values(&c.cond_pos_emb)?,
             encoder: match &c.encoder {
-                CondEncoder::Mlp(a, b) => FCondEncoder::Mlp(FLinear::from(a)?, FLinear::from(b)?),
+                CondEncoder::Mlp(a, b) => {
+                    FCondEncoder::Mlp(FLinear::from(a, p)?, FLinear::from(b, p)?)
+                }
                 CondEncoder::Transformer(e) => FCondEncoder::Transformer(
                     e.layers
                         .iter()
-                        .map(|l| FEncoderLayer::from(l, n))
+                        .map(|l| FEncoderLayer::from(l, n, p))
                         .collect::<Result<_>>()?,
                 ),
             },
@@ -194,10 +200,11 @@ impl Common {
         mask: Option<&candle_core::Tensor>,
         mem_mask: Option<&candle_core::Tensor>,
         head: &crate::nn::Linear,
+        p: WeightPrecision,
     ) -> Result<Self> {
         let (_, horizon, n) = pos_emb.dims3()?;
         Ok(Self {
-            input_emb: FLinear::from(input_emb)?,
+            input_emb: FLinear::from(input_emb, p)?,
             pos: values(pos_emb)?,
             mask: mask.map(values).transpose()?,
             mem_mask: mem_mask.map(values).transpose()?,
@@ -243,22 +250,30 @@ pub struct FastDpTransformer {
 
 impl FastDpTransformer {
     /// `None` for the encoder-only form (time not a condition), which keeps the candle path.
-    pub fn from(m: &TransformerForDiffusion, threads: usize) -> Result<Option<Self>> {
+    pub fn from(m: &TransformerForDiffusion, opts: &FastOptions) -> Result<Option<Self>> {
+        let p = opts.weights;
         let Some((cond, decoder, mem_mask)) = m.encoder_decoder() else {
             return Ok(None);
         };
-        let common = Common::new(&m.input_emb, &m.pos_emb, m.mask.as_ref(), mem_mask, &m.head)?;
+        let common = Common::new(
+            &m.input_emb,
+            &m.pos_emb,
+            m.mask.as_ref(),
+            mem_mask,
+            &m.head,
+            p,
+        )?;
         let n = common.n;
         Ok(Some(Self {
             common,
-            cond: FCondPath::from(cond)?,
+            cond: FCondPath::from(cond, p)?,
             layers: decoder
                 .iter()
-                .map(|l| FDecoderLayer::from(l, n))
+                .map(|l| FDecoderLayer::from(l, n, p))
                 .collect::<Result<_>>()?,
             ln_f: FLayerNorm::from(&m.ln_f, n)?,
-            head: FLinear::from(&m.head)?,
-            pool: Pool::new(threads),
+            head: FLinear::from(&m.head, p)?,
+            pool: Pool::new(opts.threads),
         }))
     }
 }
@@ -347,8 +362,9 @@ struct FFinal {
 fn mod_blocks(
     blocks: &[crate::nn::modulation::ModulatedBlock],
     n: usize,
+    p: WeightPrecision,
 ) -> Result<Vec<FModBlock>> {
-    blocks.iter().map(|b| FModBlock::from(b, n)).collect()
+    blocks.iter().map(|b| FModBlock::from(b, n, p)).collect()
 }
 
 /// Runs the Modulated Attention blocks over `x`: each block's modulation from SiLU(c), then
@@ -383,10 +399,10 @@ fn run_blocks<'k>(
 }
 
 impl FFinal {
-    fn from(f: &crate::model::mtdp::ModulatedHead) -> Result<Self> {
+    fn from(f: &crate::model::mtdp::ModulatedHead, p: WeightPrecision) -> Result<Self> {
         Ok(Self {
-            ada: FLinear::from(&f.ada.linear)?,
-            head: FLinear::from(&f.head)?,
+            ada: FLinear::from(&f.ada.linear, p)?,
+            head: FLinear::from(&f.head, p)?,
         })
     }
 
@@ -422,22 +438,24 @@ pub struct FastMtdp {
 }
 
 impl FastMtdp {
-    pub fn from(m: &Mtdp, threads: usize) -> Result<Self> {
+    pub fn from(m: &Mtdp, opts: &FastOptions) -> Result<Self> {
+        let p = opts.weights;
         let common = Common::new(
             &m.input_emb,
             &m.pos_emb,
             m.mask.as_ref(),
             m.memory_mask.as_ref(),
             &m.final_layer.head,
+            p,
         )?;
         let n = common.n;
         Ok(Self {
             common,
-            cond: FCondPath::from(&m.cond)?,
-            cond_proj: FLinear::from(&m.cond_proj)?,
-            blocks: mod_blocks(&m.blocks, n)?,
-            fin: FFinal::from(&m.final_layer)?,
-            pool: Pool::new(threads),
+            cond: FCondPath::from(&m.cond, p)?,
+            cond_proj: FLinear::from(&m.cond_proj, p)?,
+            blocks: mod_blocks(&m.blocks, n, p)?,
+            fin: FFinal::from(&m.final_layer, p)?,
+            pool: Pool::new(opts.threads),
         })
     }
 }
@@ -533,18 +551,23 @@ pub struct FastDit {
 }
 
 impl FastDit {
-    pub fn from(m: &DpDit, threads: usize) -> Result<Self> {
-        let common = Common::new(&m.input_emb, &m.pos_emb, None, None, &m.final_layer.head)?;
+    pub fn from(m: &DpDit, opts: &FastOptions) -> Result<Self> {
+        let p = opts.weights;
+        let common = Common::new(&m.input_emb, &m.pos_emb, None, None, &m.final_layer.head, p)?;
         let n = common.n;
         Ok(Self {
             common,
             freqs: values(&m.time_freq.freqs)?,
-            t0: FLinear::from(&m.t_mlp0)?,
-            t2: FLinear::from(&m.t_mlp2)?,
-            cond_emb: m.cond_emb.as_ref().map(FLinear::from).transpose()?,
-            blocks: mod_blocks(&m.blocks, n)?,
-            fin: FFinal::from(&m.final_layer)?,
-            pool: Pool::new(threads),
+            t0: FLinear::from(&m.t_mlp0, p)?,
+            t2: FLinear::from(&m.t_mlp2, p)?,
+            cond_emb: m
+                .cond_emb
+                .as_ref()
+                .map(|l| FLinear::from(l, p))
+                .transpose()?,
+            blocks: mod_blocks(&m.blocks, n, p)?,
+            fin: FFinal::from(&m.final_layer, p)?,
+            pool: Pool::new(opts.threads),
         })
     }
 }

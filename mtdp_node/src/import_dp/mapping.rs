@@ -392,7 +392,7 @@ fn transformer(
             c.n_obs_steps,
         );
     }
-    if c.n_head == 0 || c.n_emb % c.n_head != 0 {
+    if c.n_head == 0 || !c.n_emb.is_multiple_of(c.n_head) {
         return Err(Error::config(format!(
             "cfg.policy.model.n_emb ({}) is not divisible by n_head ({})",
             c.n_emb, c.n_head

@@ -301,7 +301,7 @@ impl<'a> Machine<'a> {
     }
 
     fn set_items(&mut self, target: &Value, flat: Vec<Value>) -> Result<(), PickleError> {
-        if flat.len() % 2 != 0 {
+        if !flat.len().is_multiple_of(2) {
             return self.err("SETITEMS with an odd number of values");
         }
         let mut it = flat.into_iter();

@@ -111,9 +111,12 @@ impl super::NoiseModel for DpDit {
         self.final_layer.forward_t(&x, &c, train)
     }
 
-    fn fast(&self, threads: usize) -> Result<Option<Box<dyn crate::fast::FastModel>>> {
+    fn fast(
+        &self,
+        opts: &crate::fast::FastOptions,
+    ) -> Result<Option<Box<dyn crate::fast::FastModel>>> {
         Ok(Some(Box::new(crate::fast::transformer::FastDit::from(
-            self, threads,
+            self, opts,
         )?)))
     }
 }

@@ -277,9 +277,12 @@ impl TransformerForDiffusion {
 }
 
 impl super::NoiseModel for TransformerForDiffusion {
-    fn fast(&self, threads: usize) -> Result<Option<Box<dyn crate::fast::FastModel>>> {
+    fn fast(
+        &self,
+        opts: &crate::fast::FastOptions,
+    ) -> Result<Option<Box<dyn crate::fast::FastModel>>> {
         Ok(
-            crate::fast::transformer::FastDpTransformer::from(self, threads)?
+            crate::fast::transformer::FastDpTransformer::from(self, opts)?
                 .map(|m| Box::new(m) as Box<dyn crate::fast::FastModel>),
         )
     }

@@ -52,8 +52,13 @@ fn d_true() -> bool {
 /// `Conv1d(k, pad k/2) -> GroupNorm -> Mish` (`block.0`, `block.1`).
 #[derive(Clone, Debug)]
 pub(crate) struct Conv1dBlock {
-    conv: Conv1d,
+    pub(crate) conv: Conv1d,
     norm: GroupNorm,
+    /// The GroupNorm's affine weight and bias (candle's `GroupNorm` keeps them private) and
+    /// group count, for the fast path.
+    pub(crate) norm_weight: Tensor,
+    pub(crate) norm_bias: Tensor,
+    pub(crate) groups: usize,
 }
 
 impl Conv1dBlock {
@@ -68,9 +73,15 @@ impl Conv1dBlock {
             padding: k / 2,
             ..Default::default()
         };
+        let nvb = vb.pp("block.1");
+        let norm_weight = nvb.get_with_hints(c_out, "weight", candle_nn::Init::Const(1.0))?;
+        let norm_bias = nvb.get_with_hints(c_out, "bias", candle_nn::Init::Const(0.0))?;
         Ok(Self {
             conv: candle_nn::conv1d(c_in, c_out, k, cfg, vb.pp("block.0"))?,
-            norm: candle_nn::group_norm(groups, c_out, 1e-5, vb.pp("block.1"))?,
+            norm: GroupNorm::new(norm_weight.clone(), norm_bias.clone(), c_out, groups, 1e-5)?,
+            norm_weight,
+            norm_bias,
+            groups,
         })
     }
 
@@ -83,12 +94,12 @@ impl Conv1dBlock {
 /// condition in between (`scale * x + bias`, or `x + bias`), 1x1 residual conv if channels change.
 #[derive(Clone, Debug)]
 pub(crate) struct CondResBlock {
-    block0: Conv1dBlock,
-    block1: Conv1dBlock,
-    cond_encoder: Linear,
-    residual_conv: Option<Conv1d>,
+    pub(crate) block0: Conv1dBlock,
+    pub(crate) block1: Conv1dBlock,
+    pub(crate) cond_encoder: Linear,
+    pub(crate) residual_conv: Option<Conv1d>,
     c_out: usize,
-    predict_scale: bool,
+    pub(crate) predict_scale: bool,
 }
 
 impl CondResBlock {
@@ -159,7 +170,7 @@ pub(crate) fn downsample(dim: usize, vb: VarBuilder) -> Result<Conv1d> {
 /// kernel (equal to the native op; a unit test checks it).
 #[derive(Clone, Debug)]
 pub(crate) struct Upsample {
-    native: ConvTranspose1d,
+    pub(crate) native: ConvTranspose1d,
 }
 
 impl Upsample {
@@ -207,9 +218,9 @@ impl Upsample {
 /// (`diffusion_step_encoder.1`, `.3`).
 #[derive(Clone, Debug)]
 pub(crate) struct StepEncoder {
-    emb: SinusoidalPosEmb,
-    l1: Linear,
-    l2: Linear,
+    pub(crate) emb: SinusoidalPosEmb,
+    pub(crate) l1: Linear,
+    pub(crate) l2: Linear,
 }
 
 impl StepEncoder {
@@ -239,6 +250,9 @@ pub(crate) trait StageBlock: Send + Sync {
         obs: Option<&Tensor>,
         train: bool,
     ) -> Result<Tensor>;
+
+    /// The block's copy for the batch-1 fast path.
+    fn fast(&self, opts: &crate::fast::FastOptions) -> Result<crate::fast::unet::FStage>;
 }
 
 impl StageBlock for CondResBlock {
@@ -252,18 +266,24 @@ impl StageBlock for CondResBlock {
     ) -> Result<Tensor> {
         CondResBlock::forward(self, x, global)
     }
+
+    fn fast(&self, opts: &crate::fast::FastOptions) -> Result<crate::fast::unet::FStage> {
+        Ok(crate::fast::unet::FStage::Res(Box::new(
+            crate::fast::unet::FResBlock::from(self, opts)?,
+        )))
+    }
 }
 
 pub(crate) struct DownStage {
-    res: CondResBlock,
-    second: Box<dyn StageBlock>,
-    down: Option<Conv1d>,
+    pub(crate) res: CondResBlock,
+    pub(crate) second: Box<dyn StageBlock>,
+    pub(crate) down: Option<Conv1d>,
 }
 
 pub(crate) struct UpStage {
-    res: CondResBlock,
-    second: Box<dyn StageBlock>,
-    up: Option<Upsample>,
+    pub(crate) res: CondResBlock,
+    pub(crate) second: Box<dyn StageBlock>,
+    pub(crate) up: Option<Upsample>,
 }
 
 /// Builds the block that sits second in a stage, given (channels, cond_dim, its VarBuilder).
@@ -272,15 +292,15 @@ pub(crate) type SecondBlockFn<'a> =
 
 /// diffusion_policy's `ConditionalUnet1D`. With a custom second-block builder it is MUDP's trunk.
 pub struct ConditionalUnet1D {
-    step_encoder: StepEncoder,
-    local_cond_encoder: Option<(CondResBlock, CondResBlock)>,
-    down: Vec<DownStage>,
-    mid: Vec<CondResBlock>,
-    up: Vec<UpStage>,
-    final_block: Conv1dBlock,
-    final_conv: Conv1d,
-    n_obs_steps: usize,
-    global_cond_dim: usize,
+    pub(crate) step_encoder: StepEncoder,
+    pub(crate) local_cond_encoder: Option<(CondResBlock, CondResBlock)>,
+    pub(crate) down: Vec<DownStage>,
+    pub(crate) mid: Vec<CondResBlock>,
+    pub(crate) up: Vec<UpStage>,
+    pub(crate) final_block: Conv1dBlock,
+    pub(crate) final_conv: Conv1d,
+    pub(crate) n_obs_steps: usize,
+    pub(crate) global_cond_dim: usize,
 }
 
 impl ConditionalUnet1D {
@@ -470,6 +490,14 @@ impl super::NoiseModel for ConditionalUnet1D {
         train: bool,
     ) -> Result<Tensor> {
         self.forward_local(sample, timestep, cond, None, train)
+    }
+
+    fn fast(
+        &self,
+        opts: &crate::fast::FastOptions,
+    ) -> Result<Option<Box<dyn crate::fast::FastModel>>> {
+        Ok(crate::fast::unet::FastUnet::from(self, opts)?
+            .map(|m| Box::new(m) as Box<dyn crate::fast::FastModel>))
     }
 }
 

@@ -40,9 +40,12 @@ pub trait NoiseModel: Send + Sync {
         train: bool,
     ) -> Result<Tensor>;
 
-    /// A copy of the network for fast batch-1 inference ([`crate::fast`]), split across
-    /// `threads`; `None` where the family has none (the UNets run through candle).
-    fn fast(&self, _threads: usize) -> Result<Option<Box<dyn crate::fast::FastModel>>> {
+    /// A copy of the network for fast batch-1 inference ([`crate::fast`]); `None` where there
+    /// is none (a UNet with a local condition).
+    fn fast(
+        &self,
+        _opts: &crate::fast::FastOptions,
+    ) -> Result<Option<Box<dyn crate::fast::FastModel>>> {
         Ok(None)
     }
 

@@ -56,7 +56,7 @@ impl MudpBlock {
         mlp_ratio: usize,
         vb: VarBuilder,
     ) -> Result<Self> {
-        if n_head == 0 || c % n_head != 0 {
+        if n_head == 0 || !c.is_multiple_of(n_head) {
             return Err(crate::Error::config(format!(
                 "mudp: channel count {c} is not divisible by n_head {n_head}"
             )));
@@ -80,8 +80,8 @@ impl MudpBlock {
     }
 }
 
-/// Sinusoidal position code (1, T, C), as in "Attention is all you need".
-fn position_code(t: usize, c: usize, dev: &candle_core::Device) -> Result<Tensor> {
+/// Sinusoidal position code (T, C) row-major, as in "Attention is all you need".
+pub(crate) fn position_code_values(t: usize, c: usize) -> Vec<f32> {
     let mut v = vec![0f32; t * c];
     for p in 0..t {
         for i in 0..c {
@@ -90,7 +90,16 @@ fn position_code(t: usize, c: usize, dev: &candle_core::Device) -> Result<Tensor
             v[p * c + i] = if i % 2 == 0 { angle.sin() } else { angle.cos() } as f32;
         }
     }
-    Ok(Tensor::from_vec(v, (1, t, c), dev)?)
+    v
+}
+
+/// [`position_code_values`] as a (1, T, C) tensor.
+fn position_code(t: usize, c: usize, dev: &candle_core::Device) -> Result<Tensor> {
+    Ok(Tensor::from_vec(
+        position_code_values(t, c),
+        (1, t, c),
+        dev,
+    )?)
 }
 
 impl StageBlock for MudpBlock {
@@ -131,6 +140,18 @@ impl StageBlock for MudpBlock {
         debug_assert_eq!(y.dim(0)?, b);
         Ok(y.transpose(1, 2)?.contiguous()?)
     }
+
+    fn fast(&self, opts: &crate::fast::FastOptions) -> Result<crate::fast::unet::FStage> {
+        Ok(crate::fast::unet::FStage::Mudp(Box::new(
+            crate::fast::unet::FMudpBlock::new(
+                &self.block,
+                &self.cond_time_emb,
+                &self.cond_obs_emb,
+                self.step_dim,
+                opts,
+            )?,
+        )))
+    }
 }
 
 /// MUDP: DP-UNet whose down / up stages have a Modulated Attention block as their second block.
@@ -165,5 +186,12 @@ impl super::NoiseModel for Mudp {
         train: bool,
     ) -> Result<Tensor> {
         self.unet.forward_local(sample, timestep, cond, None, train)
+    }
+
+    fn fast(
+        &self,
+        opts: &crate::fast::FastOptions,
+    ) -> Result<Option<Box<dyn crate::fast::FastModel>>> {
+        self.unet.fast(opts)
     }
 }

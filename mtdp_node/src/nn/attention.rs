@@ -43,7 +43,7 @@ impl MultiheadAttention {
         zero_out: bool,
         vb: VarBuilder,
     ) -> Result<Self> {
-        if n_head == 0 || embed_dim % n_head != 0 {
+        if n_head == 0 || !embed_dim.is_multiple_of(n_head) {
             return Err(crate::Error::config(format!(
                 "embedding size {embed_dim} is not divisible by n_head {n_head}"
             )));

@@ -488,7 +488,7 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
             }
             last_loss = loss_v;
             let sps = samples_done as f64 / t0.elapsed().as_secs_f64().max(1e-9);
-            if run.step % cfg.log_every_steps == 0 || run.step == 1 {
+            if run.step.is_multiple_of(cfg.log_every_steps) || run.step == 1 {
                 train_pts.push((run.step, loss_v));
                 log.row(&[
                     run.step.to_string(),
@@ -511,7 +511,7 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         run.epoch += 1;
         run.batch_in_epoch = 0;
         let e = run.epoch;
-        if e % cfg.val_every_epochs == 0 || e == cfg.num_epochs {
+        if e.is_multiple_of(cfg.val_every_epochs) || e == cfg.num_epochs {
             if let Some(v) = run.validate(&data.val)? {
                 val_pts.push((run.step, v));
                 log.row(&[
@@ -531,7 +531,7 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
                 }
             }
         }
-        if e % cfg.checkpoint_every_epochs == 0 {
+        if e.is_multiple_of(cfg.checkpoint_every_epochs) {
             run.save_policy(&format!("epoch_{e:04}.safetensors"), &[])?;
         }
         run.save_policy("latest.safetensors", &[])?;

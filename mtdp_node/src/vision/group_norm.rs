@@ -23,7 +23,7 @@ pub struct GroupNorm {
 
 impl GroupNorm {
     pub fn new(channels: usize, groups: usize, vb: VarBuilder) -> Result<Self> {
-        if groups == 0 || channels % groups != 0 {
+        if groups == 0 || !channels.is_multiple_of(groups) {
             return Err(Error::config(format!(
                 "GroupNorm: {groups} groups do not divide {channels} channels"
             )));
@@ -188,7 +188,7 @@ impl CustomOp3 for FusedGroupNorm {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let shape = lx.shape().clone();
         let c = shape.dims()[1];
-        if lw.dims() != [c] || lb.dims() != [c] || c % self.groups != 0 {
+        if lw.dims() != [c] || lb.dims() != [c] || !c.is_multiple_of(self.groups) {
             candle_core::bail!("fused group norm: bad parameters for {shape:?}");
         }
         let out = match (sx, sw, sb) {
