@@ -14,6 +14,7 @@
 # benches/torch_train.py.
 #
 #   benches/compare.sh [--runs N] [--unet-runs N] [--warmup N] [--threads N] [--models a,b] [--samplers ddpm:100,...]
+#                      [--weights f32,f16]   (our fast path's weight storage; each value is one row of ours)
 #   benches/compare.sh --train [--train-steps N] [--dataset PATH]
 #
 # torch is NOT a project dependency: it lives in a throwaway venv, $TORCH_PYTHON (default
@@ -23,7 +24,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-runs=20 unet_runs=3 warmup=3 threads=2 train=0 train_steps=20
+runs=20 unet_runs=3 warmup=3 threads=2 train=0 train_steps=20 weights=f32
 models=dp_transformer,mtdp:m_self_attention,mtdp:m_cross_attention,mtdp:dit_self_attention,mtdp:dit_cross_attention,dp_dit,dp_unet,mudp
 samplers=ddpm:100,ddim:10,ddim:16,ddim:60,dpmpp:10
 dataset=${MTDP_DATASET:-data/pusht_expert_200.zarr}
@@ -35,10 +36,11 @@ while [ $# -gt 0 ]; do
     --threads) threads=$2; shift 2 ;;
     --models) models=$2; shift 2 ;;
     --samplers) samplers=$2; shift 2 ;;
+    --weights) weights=$2; shift 2 ;;
     --train) train=1; shift ;;
     --train-steps) train_steps=$2; shift 2 ;;
     --dataset) dataset=$2; shift 2 ;;
-    -h|--help) sed -n '2,24p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,25p' "$0"; exit 0 ;;
     *) echo "compare.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
 done
@@ -64,12 +66,15 @@ echo "load before: $(uptime)"
 if [ "$train" = 0 ]; then
   IFS=, read -ra ms <<<"$models"
   IFS=, read -ra ss <<<"$samplers"
+  IFS=, read -ra ws <<<"$weights"
   for m in "${ms[@]}"; do
     r=$runs
     case $m in dp_unet|mudp) r=$unet_runs ;; esac
     for s in "${ss[@]}"; do
-      RAYON_NUM_THREADS=$threads "$bin" bench --model "$m" --preset paper-image --sampler "${s%%:*}" \
-        --steps "${s##*:}" --runs "$r" --warmup "$warmup" --json | tee -a "$work/ours.jsonl"
+      for w in "${ws[@]}"; do
+        RAYON_NUM_THREADS=$threads "$bin" bench --model "$m" --preset paper-image --sampler "${s%%:*}" \
+          --steps "${s##*:}" --runs "$r" --warmup "$warmup" --weights "$w" --json | tee -a "$work/ours.jsonl"
+      done
     done
   done
   if [ "$have_torch" = 1 ]; then
@@ -89,7 +94,8 @@ print(f"\n{'model':26} {'sampler':9} {'ours fwd':>9} {'torch fwd':>9} {'x':>5} {
 for r in ours:
     t = torch.get((r["model"], r["sampler"], r["steps"]))
     tf, tc = (t["forward_ms_median"], t["chunk_ms_median"]) if t else (None, None)
-    print(f"{r['model']:26} {r['sampler'] + ' ' + str(r['steps']):9} {f(r['forward_ms_median'], 9, 2)} {f(tf, 9, 2)}"
+    label = r["model"] + (" [f16]" if r.get("weights") == "f16" else "")
+    print(f"{label:26} {r['sampler'] + ' ' + str(r['steps']):9} {f(r['forward_ms_median'], 9, 2)} {f(tf, 9, 2)}"
           f" {f(tf / r['forward_ms_median'] if t else None, 5, 2)} {f(r['chunk_ms_median'], 10, 1)} {f(tc, 11, 1)}"
           f" {f(tc / r['chunk_ms_median'] if t else None, 5, 2)} {f(r['peak_rss_mb'], 8, 0)} {f(t['peak_rss_mb'] if t else None, 9, 0)}"
           f"  {t['impl'] if t else '-'}")

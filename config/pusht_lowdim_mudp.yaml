@@ -7,6 +7,8 @@
     sampler: ddpm
     num_inference_steps: 100
     seed: 0
+    # fast-path weight storage: f32 (exact) or f16 (half the bytes per step; ~1e-3 relative error)
+    weights: f32
     control_rate_hz: 10.0
     image_topics: []
     proprio_topic: /joint_states

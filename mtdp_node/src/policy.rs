@@ -174,12 +174,26 @@ impl Policy {
 
     /// Loads a checkpoint written by `mtdp train` or `mtdp import-dp`, checking every weight.
     pub fn load(path: &Path) -> Result<Self> {
+        Self::load_with(path, None)
+    }
+
+    /// [`Self::load`] with the fast path built as `fast` says (default:
+    /// [`crate::fast::FastOptions::from_env`]).
+    pub fn load_with(path: &Path, fast: Option<crate::fast::FastOptions>) -> Result<Self> {
         let ck = Checkpoint::load(path, &Device::Cpu)?;
-        Self::from_checkpoint(ck, path)
+        Self::from_checkpoint_with(ck, path, fast)
     }
 
     /// Builds from an already-read checkpoint (`path` only names it in errors).
     pub fn from_checkpoint(ck: Checkpoint, path: &Path) -> Result<Self> {
+        Self::from_checkpoint_with(ck, path, None)
+    }
+
+    fn from_checkpoint_with(
+        ck: Checkpoint,
+        path: &Path,
+        fast: Option<crate::fast::FastOptions>,
+    ) -> Result<Self> {
         let device = Device::Cpu;
         let normalizer = LinearNormalizer::from_tensors("normalizer.", ck.tensors.iter())
             .map_err(|e| Error::checkpoint(path, e.to_string()))?;
@@ -190,7 +204,7 @@ impl Policy {
         weights
             .finish(&["model.", "obs_encoder."])
             .map_err(|m| Error::checkpoint(path, m))?;
-        policy.enable_fast_path(None)?;
+        policy.enable_fast_path(fast)?;
         Ok(policy)
     }
 

@@ -430,7 +430,10 @@ fn bench(a: &BenchArgs) -> Result<()> {
     if let Some(w) = &a.weights {
         let mut opts = mtdp::fast::FastOptions::from_env()?;
         opts.weights = w.parse().context("--weights")?;
-        policy.enable_fast_path(Some(opts))?;
+        if policy.fast_options().map(|o| o.weights) != Some(opts.weights) {
+            policy.disable_fast_path();
+            policy.enable_fast_path(Some(opts))?;
+        }
     }
     let spec = a.sampler.resolve(&policy.config().sampler)?;
     let mut r = mtdp::bench::run(&policy, &name, &spec, a.runs, a.warmup)?;

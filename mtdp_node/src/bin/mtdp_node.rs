@@ -53,7 +53,15 @@ fn main() -> ExitCode {
             params.checkpoint.display()
         ));
     }
-    let policy = match Policy::load(&params.checkpoint) {
+    let fast = match mtdp::fast::FastOptions::from_env() {
+        Ok(mut o) => {
+            o.weights = params.weights.unwrap_or(o.weights);
+            o.threads = params.threads.unwrap_or(o.threads);
+            o
+        }
+        Err(e) => return config_error(e),
+    };
+    let policy = match Policy::load_with(&params.checkpoint, Some(fast)) {
         Ok(p) => p,
         Err(e) => return config_error(format!("checkpoint {}: {e}", params.checkpoint.display())),
     };

@@ -107,6 +107,10 @@ pub struct NodeParams {
     pub action_qos: TopicQos,
     pub diagnostics_period_s: f64,
     pub reset_service_mapping: ServiceMappingChoice,
+    /// Weight storage of the batch-1 fast path (`None`: `MTDP_WEIGHTS`, else f32).
+    pub weights: Option<crate::fast::WeightPrecision>,
+    /// Threads of the fast path (`None`: `MTDP_THREADS`, else the cores up to 4).
+    pub threads: Option<usize>,
 }
 
 /// Names of all parameters, for warnings about unknown ones.
@@ -135,6 +139,8 @@ pub const NAMES: &[&str] = &[
     "action_qos_depth",
     "diagnostics_period_s",
     "reset_service_mapping",
+    "weights",
+    "threads",
     "use_sim_time",
 ];
 
@@ -298,7 +304,20 @@ impl NodeParams {
                 ))
             }
         };
+        let weights = r
+            .string("weights")?
+            .map(|s| {
+                s.parse::<crate::fast::WeightPrecision>()
+                    .map_err(|e| perr("weights", e.to_string()))
+            })
+            .transpose()?;
+        let threads = r.uint("threads")?.map(|n| n as usize);
+        if threads == Some(0) {
+            return Err(perr("threads", "must be at least 1"));
+        }
         Ok(Self {
+            weights,
+            threads,
             reset_service_mapping,
             checkpoint,
             sampler,
@@ -413,6 +432,11 @@ impl NodeParams {
                 P::String(spacing(self.timestep_spacing).into()),
             ),
             ("seed", P::Integer(self.seed as i64)),
+            (
+                "weights",
+                P::String(self.weights.map_or("", |w| w.name()).into()),
+            ),
+            ("threads", P::Integer(self.threads.unwrap_or(0) as i64)),
             ("control_rate_hz", P::Double(self.control_rate_hz)),
             (
                 "n_action_steps",
@@ -488,6 +512,7 @@ mod tests {
         assert_eq!(p.image_qos.reliability, Reliability::BestEffort);
         assert_eq!(p.action_qos.reliability, Reliability::Reliable);
         assert!(p.sampler.is_none() && p.n_action_steps.is_none());
+        assert!(p.weights.is_none() && p.threads.is_none());
 
         let mut m = base.clone();
         m.remove("checkpoint");
@@ -508,6 +533,8 @@ mod tests {
                 RawValue::String("sometimes".into()),
             ),
             ("n_action_steps", RawValue::Int(0)),
+            ("weights", RawValue::String("f8".into())),
+            ("threads", RawValue::Int(0)),
         ] {
             let mut m = base.clone();
             m.insert(k.into(), v);
@@ -516,7 +543,11 @@ mod tests {
         let mut m = base;
         m.insert("sampler".into(), RawValue::String("ddim".into()));
         m.insert("control_rate_hz".into(), RawValue::Int(20));
+        m.insert("weights".into(), RawValue::String("f16".into()));
+        m.insert("threads".into(), RawValue::Int(1));
         let p = NodeParams::from_raw(&m).unwrap();
+        assert_eq!(p.weights, Some(crate::fast::WeightPrecision::F16));
+        assert_eq!(p.threads, Some(1));
         assert_eq!(p.sampler, Some(SamplerKind::Ddim));
         assert_eq!(p.control_rate_hz, 20.0);
     }
