@@ -209,6 +209,50 @@ fn ros_node_serves_a_real_checkpoint() {
     );
 }
 
+/// A UNet-family checkpoint (MUDP) served on the fast path with half-precision weights and one
+/// thread, selected by the parameter file; the parameters report what was chosen.
+#[test]
+fn ros_node_serves_mudp_with_half_precision_weights() {
+    let dir = tmpdir("mudp_f16");
+    let ckpt = make_checkpoint(&dir, "mudp", "tiny");
+    let params = write_params(&dir, &ckpt, "    weights: f16\n    threads: 1\n");
+    let domain = domain_for(23);
+    let _node = spawn_node(domain, &params);
+    let mut peer = Peer::new(domain);
+    let chunks = peer.collect::<JointTrajectory>("/mtdp_node/action_chunk", reliable(10));
+    let js = peer.publisher::<JointState>("/joint_states", best_effort(10));
+    let t0 = Instant::now();
+    publish_steps(&js, 0, 30);
+    let got = chunks_after(&chunks, t0);
+    assert!(got.len() >= 2, "{} chunks", got.len());
+    for c in &got {
+        assert_eq!(c.points.len(), 8);
+        assert!(c
+            .points
+            .iter()
+            .all(|p| p.positions.len() == 2 && p.positions.iter().all(|v| v.is_finite())));
+    }
+    let resp: GetParametersResponse = peer
+        .call(
+            "/mtdp_node/get_parameters",
+            "rcl_interfaces",
+            "GetParameters",
+            GetParametersRequest {
+                names: vec!["weights".into(), "threads".into()],
+            },
+            Duration::from_secs(5),
+        )
+        .expect("get_parameters answered");
+    let vals: Vec<ParameterValue> = resp.values.into_iter().map(ParameterValue::from).collect();
+    assert_eq!(
+        vals,
+        vec![
+            ParameterValue::String("f16".into()),
+            ParameterValue::Integer(1)
+        ]
+    );
+}
+
 /// Observation in -> chunk out, end to end over DDS: reset, publish To = 2 steps, time from
 /// publishing the second to receiving the chunk; repeated. Prints p50 / p99.
 /// `MTDP_BENCH_MODELS="dp_transformer mtdp" MTDP_BENCH_PRESET=paper-image cargo test -p
