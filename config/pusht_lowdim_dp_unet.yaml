@@ -9,6 +9,8 @@
     seed: 0
     # fast-path weight storage: f32 (exact) or f16 (half the bytes per step; ~1e-3 relative error)
     weights: f32
+    # the node predicts one chunk at a time: true keeps the candle copy of the weights too
+    keep_reference_network: false
     control_rate_hz: 10.0
     image_topics: []
     proprio_topic: /joint_states

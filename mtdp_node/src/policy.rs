@@ -67,6 +67,37 @@ pub struct Policy {
     fast_opts: Option<crate::fast::FastOptions>,
 }
 
+/// What stands in for a released candle network.
+struct Released;
+
+impl NoiseModel for Released {
+    fn forward_t(
+        &self,
+        _sample: &Tensor,
+        _timestep: &Tensor,
+        _cond: Option<&Tensor>,
+        _train: bool,
+    ) -> Result<Tensor> {
+        Err(Error::input(
+            "this policy serves one chunk at a time: its candle network was released to save \
+             memory (batch 1 runs on the fast path; keep the network to run batches)",
+        ))
+    }
+
+    fn fast(
+        &self,
+        _opts: &crate::fast::FastOptions,
+    ) -> Result<Option<Box<dyn crate::fast::FastModel>>> {
+        Err(Error::config(
+            "the candle network was released: the fast copy cannot be rebuilt",
+        ))
+    }
+
+    fn released(&self) -> bool {
+        true
+    }
+}
+
 /// Standard-normal tensor of `shape` drawn from `rng` (reproducible for a seed).
 pub fn randn(rng: &mut impl Rng, shape: &[usize], device: &Device) -> Result<Tensor> {
     let n: usize = shape.iter().product();
@@ -214,6 +245,11 @@ impl Policy {
     /// nothing when `MTDP_FAST=0`. Only for policies whose weights no longer change: a trainable
     /// policy keeps the candle path.
     pub fn enable_fast_path(&mut self, opts: Option<crate::fast::FastOptions>) -> Result<bool> {
+        if self.reference_released() {
+            return Err(Error::config(
+                "the candle network was released: the fast copy cannot be rebuilt",
+            ));
+        }
         if !crate::fast::enabled() {
             self.fast = None;
             return Ok(false);
@@ -228,10 +264,34 @@ impl Policy {
         Ok(self.fast.is_some())
     }
 
-    /// Drops the fast copy: every forward goes through the candle modules.
+    /// Drops the fast copy: every forward goes through the candle modules. Does nothing once
+    /// the candle network was released ([`Self::release_reference_network`]).
     pub fn disable_fast_path(&mut self) {
+        if self.reference_released() {
+            tracing::warn!("the candle network was released: keeping the fast path");
+            return;
+        }
         self.fast = None;
         self.fast_opts = None;
+    }
+
+    /// Frees the candle copy of the network and keeps only the fast copy, for a process that
+    /// predicts one chunk at a time (the node): the weights are then held once instead of
+    /// twice (the UNets hold ~1 GB of f32 weights). Afterwards batches larger than 1 fail with
+    /// an error that says so. Errors when there is no fast copy to keep.
+    pub fn release_reference_network(&mut self) -> Result<()> {
+        if self.fast.is_none() {
+            return Err(Error::config(
+                "no fast copy of the network (MTDP_FAST=0?): the candle network is kept",
+            ));
+        }
+        self.model = Box::new(Released);
+        Ok(())
+    }
+
+    /// Whether [`Self::release_reference_network`] was called.
+    pub fn reference_released(&self) -> bool {
+        self.model.released()
     }
 
     /// How the fast copy was built (None without one).

@@ -257,3 +257,43 @@ fn unet_session_rejects_a_horizon_it_cannot_halve() {
         .expect_err("odd horizon must fail");
     assert!(err.to_string().contains("divisible by"), "{err}");
 }
+
+/// A node keeps only the fast copy: batch-1 chunks are unchanged, batches fail with an error
+/// that says why, and the fast copy cannot be dropped or rebuilt by mistake.
+#[test]
+fn releasing_the_candle_network_keeps_batch_one_serving() {
+    let dev = Device::Cpu;
+    let cfg = mtdp::presets::policy_config("tiny", "mudp").unwrap();
+    let mut policy = random_policy(cfg.clone(), 5, 2);
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(8);
+    let cond = randn(&mut rng, &[1, cfg.n_obs_steps, cfg.obs.feature_dim()], &dev).unwrap();
+    let po = PredictOptions {
+        sampler: Some(SamplerSpec {
+            kind: SamplerKind::Ddim,
+            num_inference_steps: 10,
+            timestep_spacing: TimestepSpacing::Leading,
+            eta: 0.0,
+        }),
+        seed: 2,
+        init_noise: None,
+    };
+    let before = policy.sample_actions(&cond, &po).unwrap().action_pred;
+    policy.release_reference_network().unwrap();
+    assert!(policy.reference_released());
+    let after = policy.sample_actions(&cond, &po).unwrap().action_pred;
+    let d = max_abs(
+        &before.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        &after.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+    );
+    assert_eq!(d, 0.0);
+    let two = Tensor::cat(&[&cond, &cond], 0).unwrap();
+    let err = policy
+        .sample_actions(&two, &po)
+        .expect_err("batch 2 must fail");
+    assert!(err.to_string().contains("released"), "{err}");
+    policy.disable_fast_path();
+    assert!(policy.fast_model().is_some(), "the only copy was dropped");
+    assert!(policy
+        .enable_fast_path(Some(fast_opts(1, WeightPrecision::F32)))
+        .is_err());
+}

@@ -65,6 +65,13 @@ fn main() -> ExitCode {
         Ok(p) => p,
         Err(e) => return config_error(format!("checkpoint {}: {e}", params.checkpoint.display())),
     };
+    let mut policy = policy;
+    if !params.keep_reference_network && policy.fast_model().is_some() {
+        // the node predicts one chunk at a time: hold the weights once (the fast copy)
+        if let Err(e) = policy.release_reference_network() {
+            tracing::warn!("keeping the candle network: {e}");
+        }
+    }
     let cfg = policy.config().clone();
     let sampler = match params.resolve(&cfg) {
         Ok(s) => s,

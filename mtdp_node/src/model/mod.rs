@@ -49,6 +49,11 @@ pub trait NoiseModel: Send + Sync {
         Ok(None)
     }
 
+    /// Whether this is the stand-in of a released network (`Policy::release_reference_network`).
+    fn released(&self) -> bool {
+        false
+    }
+
     /// Inference forward (no dropout).
     fn forward(&self, sample: &Tensor, timestep: &Tensor, cond: Option<&Tensor>) -> Result<Tensor> {
         self.forward_t(sample, timestep, cond, false)

@@ -111,6 +111,9 @@ pub struct NodeParams {
     pub weights: Option<crate::fast::WeightPrecision>,
     /// Threads of the fast path (`None`: `MTDP_THREADS`, else the cores up to 4).
     pub threads: Option<usize>,
+    /// Keep the candle copy of the network beside the fast copy (default false: the node
+    /// predicts at batch 1 only, so the weights are held once).
+    pub keep_reference_network: bool,
 }
 
 /// Names of all parameters, for warnings about unknown ones.
@@ -141,6 +144,7 @@ pub const NAMES: &[&str] = &[
     "reset_service_mapping",
     "weights",
     "threads",
+    "keep_reference_network",
     "use_sim_time",
 ];
 
@@ -315,9 +319,20 @@ impl NodeParams {
         if threads == Some(0) {
             return Err(perr("threads", "must be at least 1"));
         }
+        let keep_reference_network = match raw.get("keep_reference_network") {
+            None => false,
+            Some(RawValue::Bool(b)) => *b,
+            Some(v) => {
+                return Err(perr(
+                    "keep_reference_network",
+                    format!("expected true or false, got {v:?}"),
+                ))
+            }
+        };
         Ok(Self {
             weights,
             threads,
+            keep_reference_network,
             reset_service_mapping,
             checkpoint,
             sampler,
@@ -437,6 +452,10 @@ impl NodeParams {
                 P::String(self.weights.map_or("", |w| w.name()).into()),
             ),
             ("threads", P::Integer(self.threads.unwrap_or(0) as i64)),
+            (
+                "keep_reference_network",
+                P::Boolean(self.keep_reference_network),
+            ),
             ("control_rate_hz", P::Double(self.control_rate_hz)),
             (
                 "n_action_steps",
@@ -535,6 +554,7 @@ mod tests {
             ("n_action_steps", RawValue::Int(0)),
             ("weights", RawValue::String("f8".into())),
             ("threads", RawValue::Int(0)),
+            ("keep_reference_network", RawValue::String("yes".into())),
         ] {
             let mut m = base.clone();
             m.insert(k.into(), v);
