@@ -145,3 +145,17 @@ fn ros_cli_shipped_parameter_files_parse() {
     }
     assert!(n >= 12, "{n} parameter files");
 }
+
+#[test]
+fn ros_cli_help_lists_every_parameter() {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_mtdp_node"))
+        .arg("--help")
+        .output()
+        .expect("run mtdp_node --help");
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("usage: mtdp_node --ros-args"), "{text}");
+    for name in mtdp::ros::params::NAMES {
+        assert!(text.contains(name), "--help does not list `{name}`");
+    }
+}

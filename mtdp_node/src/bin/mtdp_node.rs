@@ -21,7 +21,25 @@ fn config_error(msg: impl std::fmt::Display) -> ExitCode {
     ExitCode::from(2)
 }
 
+const USAGE: &str = "\
+usage: mtdp_node --ros-args --params-file config/<file>.yaml [-p name:=value] [-r __ns:=/ns]
+                 [-r __node:=name] [-r /from:=/to]
+environment: ROS_DOMAIN_ID (domain), ROS_LOCALHOST_ONLY=1 (loopback DDS), MTDP_LOG (log filter),
+             MTDP_THREADS / MTDP_WEIGHTS (fast-path defaults), MTDP_FAST=0 (candle path)
+exit status: 2 with one line naming the bad argument, file or parameter; 1 other start-up failures";
+
 fn main() -> ExitCode {
+    if std::env::args()
+        .skip(1)
+        .take_while(|a| a != "--ros-args")
+        .any(|a| a == "-h" || a == "--help")
+    {
+        println!(
+            "{USAGE}\nparameters (see config/*.yaml): {}",
+            NAMES.join(", ")
+        );
+        return ExitCode::SUCCESS;
+    }
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
         .with_env_filter(
