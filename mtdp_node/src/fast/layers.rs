@@ -1,5 +1,6 @@
-//! Fast-path copies of the transformer layers (weights as plain `f32` vectors), built from
-//! the candle modules of [`crate::nn`], with forwards over caller-owned buffers.
+//! Fast-path copies of the layers (dense weights packed into panels, f32 or f16; see
+//! [`super::packed`]), built from the candle modules of [`crate::nn`], with forwards over
+//! caller-owned buffers.
 
 use candle_core::Tensor;
 
