@@ -33,7 +33,7 @@ demo: setup
 lint: venv
 	cargo fmt --all -- --check
 	cargo clippy --locked --workspace --all-targets -- -D warnings
-	$(PY) -m ruff check sim_bridge_py tests
+	$(PY) -m ruff check sim_bridge_py tests benches
 
 test-rust: venv
 	cargo test --locked --workspace

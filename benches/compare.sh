@@ -9,7 +9,10 @@
 # `torch_models.py --parity`) for mtdp, dp_dit and mudp.
 # Training (--train): samples/s of one optimizer step, lowdim PushT transformer (dp_transformer
 # and mtdp) at our config size (4 layers, n_emb 128, batch 64) and at the reference size
-# (8 layers, n_emb 256, batch 256), 1 and 2 threads; ours from `mtdp train` (per-step timings of
+# (8 layers, n_emb 256, batch 256), 1 and 2 threads, and the paper's image config
+# (config/train/pusht_image_*.yaml: ResNet-18 GN + SpatialSoftmax trained with the transformer,
+# two 96x96 frames cropped to 84, batch 64), 2 threads; ours from `mtdp train` with as many
+# data-parallel workers as threads (per-step timings of
 # MTDP_PROFILE, data loading excluded as on the torch side; needs the PushT zarr), torch from
 # benches/torch_train.py.
 #
@@ -109,17 +112,24 @@ if ! [ -d "$dataset" ]; then
   echo "compare.sh: no dataset at $dataset (--dataset or MTDP_DATASET): our training side is skipped" >&2
 else
   for fam in mtdp dp_transformer; do
-    for size in ours reference; do
+    for size in ours reference image; do
       cfg=config/train/pusht_lowdim_$fam.yaml
+      thread_counts="1 2"
       if [ "$size" = reference ]; then
         sed -e 's/n_layer: 4/n_layer: 8/' -e 's/n_emb: 128/n_emb: 256/' -e 's/batch_size: 64/batch_size: 256/' \
             -e 's/p_drop_attn: 0.0/p_drop_attn: 0.01/' "$cfg" >"$work/ref_$fam.yaml"
         cfg=$work/ref_$fam.yaml
+      elif [ "$size" = image ]; then
+        # the paper's image config (ResNet-18 GN + SpatialSoftmax, 8 layers, n_emb 256, batch 64)
+        cfg=config/train/pusht_image_$fam.yaml
+        thread_counts="2"
       fi
-      for th in 1 2; do
+      for th in $thread_counts; do
         out=$work/run_${fam}_${size}_$th
-        line=$(RAYON_NUM_THREADS=$th MTDP_PROFILE=1 "$bin" train --config "$cfg" --dataset "$dataset" \
-               --max-steps "$((train_steps + 3))" --out "$out" --quiet 2>"$out.err")
+        # N threads = N data-parallel workers of one core each (`workers:` in the config)
+        { cat "$cfg"; echo "workers: $th"; } >"$work/cfg_${fam}_${size}_$th.yaml"
+        line=$(RAYON_NUM_THREADS=1 MTDP_PROFILE=1 "$bin" train --config "$work/cfg_${fam}_${size}_$th.yaml" \
+               --dataset "$dataset" --max-steps "$((train_steps + 3))" --out "$out" --quiet 2>"$out.err")
         python3 - "$out.err" "$fam" "$size" "$th" "$cfg" "$line" <<'PY' | tee -a "$work/ours_train.jsonl"
 import json, re, sys
 err, fam, size, th, cfg, line = sys.argv[1:]
@@ -136,8 +146,9 @@ PY
   done
 fi
 if [ "$have_torch" = 1 ]; then
-  "$py" benches/torch_train.py --dp-src "$dp_src" --steps "$train_steps" 2> >(grep -v Warning >&2) \
-    | tee "$work/torch_train.jsonl"
+  { "$py" benches/torch_train.py --dp-src "$dp_src" --steps "$train_steps" --sizes ours,reference
+    "$py" benches/torch_train.py --dp-src "$dp_src" --steps "$train_steps" --sizes image --threads 2
+  } 2> >(grep -v Warning >&2) | tee "$work/torch_train.jsonl"
 fi
 touch "$work/ours_train.jsonl" "$work/torch_train.jsonl"
 echo "load after: $(uptime)"

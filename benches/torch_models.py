@@ -334,7 +334,7 @@ def build(model: str, dp_src: str | None = None) -> tuple[nn.Module, int]:
 
 def forward(model: str, net: nn.Module, sample: Tensor, t: Tensor, cond: Tensor) -> Tensor:
     """Calls a port (or DP's UNet, which takes the flat global condition) uniformly."""
-    if model.startswith("mudp") or model.startswith("dp_unet"):
+    if model.startswith(("mudp", "dp_unet")):
         return net(sample, t, global_cond=cond.reshape(cond.shape[0], -1))
     return net(sample, t, cond)
 

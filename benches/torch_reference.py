@@ -37,7 +37,7 @@ import torch
 from torch import Tensor, nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import torch_models  # noqa: E402
+import torch_models
 
 ALL_MODELS = [
     "dp_transformer",
@@ -83,7 +83,9 @@ def build(model: str, dp_src: str | None) -> tuple[nn.Module, int, str]:
     if model in ("dp_transformer", "dp_unet"):
         torch_models.import_dp(dp_src)
     if model == "dp_transformer":
-        from diffusion_policy.model.diffusion.transformer_for_diffusion import TransformerForDiffusion
+        from diffusion_policy.model.diffusion.transformer_for_diffusion import (
+            TransformerForDiffusion,
+        )
 
         s = torch_models.TransformerSize()
         net = TransformerForDiffusion(

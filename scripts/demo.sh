@@ -1,22 +1,24 @@
 #!/usr/bin/env bash
-# The main job: simulated PushT episodes driven by the Rust policy node over ROS 2 topics.
-#   scripts/demo.sh [--task pusht] [--model mtdp|mtdp_i|dp_transformer|...] [--episodes N]
-#                   [--params FILE] [--out DIR] [--seed S] [--checkpoint F]
-#                   [--sampler ddpm|ddim|dpmpp --steps N]
+# The main job: simulated episodes driven by the Rust policy node over ROS 2 topics.
+#   scripts/demo.sh [--task pusht|lift|...] [--model mtdp|mtdp_i|dp_transformer|...]
+#                   [--episodes N] [--params FILE] [--sim-config FILE] [--out DIR] [--seed S]
+#                   [--checkpoint F] [--sampler ddpm|ddim|dpmpp --steps N]
 # --checkpoint / --sampler / --steps override the parameter file (`-p name:=value`).
-# Starts target/release/mtdp_node with config/<task>_lowdim_<model>.yaml (loopback DDS, a
-# fresh ROS_DOMAIN_ID), runs the simulator bridge for N episodes, prints the results table and
-# writes a rollout video of the first episode under --out.
+# Starts target/release/mtdp_node with config/pusht_lowdim_<model>.yaml (PushT) or
+# config/robosuite_<task>_<model>.yaml (robosuite tasks) on loopback DDS with a fresh
+# ROS_DOMAIN_ID, runs the simulator bridge (config/sim/<task>.yaml unless --sim-config) for N
+# episodes, prints the results table and writes a rollout video of the first episode under --out.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 task=pusht model=mtdp episodes=3 out=out/demo params="" seed=100000
-checkpoint="" sampler="" steps=""
+checkpoint="" sampler="" steps="" sim_config=""
 while [ $# -gt 0 ]; do
   case "$1" in
     --task) task=$2; shift 2 ;;
     --model) model=$2; shift 2 ;;
     --episodes) episodes=$2; shift 2 ;;
     --params) params=$2; shift 2 ;;
+    --sim-config) sim_config=$2; shift 2 ;;
     --out) out=$2; shift 2 ;;
     --seed) seed=$2; shift 2 ;;
     --checkpoint) checkpoint=$2; shift 2 ;;
@@ -25,7 +27,15 @@ while [ $# -gt 0 ]; do
     *) echo "demo.sh: unknown option $1" >&2; exit 2 ;;
   esac
 done
-[ -n "$params" ] || params=config/${task}_lowdim_${model}.yaml
+if [ -z "$params" ]; then
+  if [ "$task" = pusht ]; then params=config/pusht_lowdim_${model}.yaml
+  else params=config/robosuite_${task}_${model}.yaml; fi
+fi
+sim_args=()
+if [ -n "$sim_config" ]; then
+  [ -f "$sim_config" ] || { echo "demo.sh: no simulator config $sim_config (see config/sim/)" >&2; exit 2; }
+  sim_args+=(--config "$sim_config")
+fi
 [ -f "$params" ] || { echo "demo.sh: no parameter file $params (see config/)" >&2; exit 2; }
 node=target/release/mtdp_node
 py=.venv/bin/python
@@ -44,5 +54,5 @@ overrides=()
 node_pid=$!
 trap 'kill $node_pid 2>/dev/null || true; wait $node_pid 2>/dev/null || true' EXIT
 "$py" -m sim_bridge_py run --task "$task" --episodes "$episodes" --seed "$seed" --out "$out" \
-  --video 0 --wait-for-node 60
+  --video 0 --wait-for-node 60 "${sim_args[@]}"
 echo "demo: results and video in $out (node log: $out/node.log)"

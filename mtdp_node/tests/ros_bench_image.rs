@@ -44,6 +44,7 @@ fn make_image_checkpoint(dir: &Path, model: &str) -> PathBuf {
                 out_dim: 64,
             },
             share_rgb_model: false,
+            width: 64,
         }),
     };
     cfg.validate().unwrap();

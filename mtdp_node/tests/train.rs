@@ -191,11 +191,89 @@ fn raw_weights(run: &Path) -> std::collections::HashMap<String, Tensor> {
     candle_core::safetensors::load(run.join("latest.state.safetensors"), &Device::Cpu).unwrap()
 }
 
+/// The largest absolute difference between two runs' raw weights.
+fn max_weight_diff(a: &Path, b: &Path) -> f32 {
+    let (a, b) = (raw_weights(a), raw_weights(b));
+    assert_eq!(a.len(), b.len());
+    let mut worst = 0f32;
+    for (k, ta) in &a {
+        let d = (ta - &b[k])
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        worst = worst.max(d);
+    }
+    worst
+}
+
 #[test]
 fn resume_continues_exactly() {
-    let dir = tmp("resume");
-    make_data(&dir);
+    resume_case(1);
+}
+
+/// Data-parallel training (two workers, each with its own shard of every batch) resumes exactly
+/// too, keeps the worker count it started with even when the config on `--resume` says another,
+/// and is a different run from the single-worker one (its shards draw their own noise).
+#[test]
+fn data_parallel_resume_continues_exactly() {
+    let dir = resume_case(2);
+    let single = dir.join("single");
     let cfg = config(&dir, "zarr", "state", 20);
+    let mut one = cfg.clone();
+    one.workers = 1;
+    train(
+        &one,
+        &TrainOptions {
+            out_dir: Some(single.clone()),
+            max_steps: Some(12),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let d = max_weight_diff(&single, &dir.join("straight"));
+    assert!(d > 1e-4, "one and two workers gave the same weights ({d})");
+    // a run started with 2 workers and resumed under a config that says 1 continues with 2
+    let mixed = dir.join("mixed");
+    let mut two = cfg.clone();
+    two.workers = 2;
+    train(
+        &two,
+        &TrainOptions {
+            out_dir: Some(mixed.clone()),
+            max_steps: Some(6),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    train(
+        &one,
+        &TrainOptions {
+            out_dir: Some(mixed.clone()),
+            max_steps: Some(12),
+            resume: true,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let d = max_weight_diff(&mixed, &dir.join("straight"));
+    assert!(
+        d <= 1e-6,
+        "resumed with another config's workers: differs by {d}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// N steps, stop, resume, N steps equals 2N steps straight, with `workers` data-parallel
+/// workers; returns the folder (with `straight/` and `split/`).
+fn resume_case(workers: usize) -> PathBuf {
+    let dir = tmp(&format!("resume{workers}"));
+    make_data(&dir);
+    let mut cfg = config(&dir, "zarr", "state", 20);
+    cfg.workers = workers;
     let straight = dir.join("straight");
     train(
         &cfg,
@@ -240,22 +318,12 @@ fn resume_continues_exactly() {
     )
     .unwrap();
     assert_eq!(second.steps, 12);
-    let (a, b) = (raw_weights(&straight), raw_weights(&split));
-    assert_eq!(a.len(), b.len());
-    let mut worst = 0f32;
-    for (k, ta) in &a {
-        let d = (ta - &b[k])
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        worst = worst.max(d);
-    }
-    assert!(worst <= 1e-6, "resumed weights differ by {worst}");
-    std::fs::remove_dir_all(&dir).ok();
+    let worst = max_weight_diff(&straight, &split);
+    assert!(
+        worst <= 1e-6,
+        "{workers} worker(s): resumed weights differ by {worst}"
+    );
+    dir
 }
 
 /// `mtdp train` stops cleanly on SIGINT: exit status 0, a loadable `latest` checkpoint and

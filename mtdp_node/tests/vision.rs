@@ -550,6 +550,7 @@ fn two_camera_spec(pool: PoolHead, share: bool) -> ObsSpec {
             norm: VisionNorm::GroupNorm,
             pool,
             share_rgb_model: share,
+            width: 64,
         }),
     }
 }
@@ -565,6 +566,79 @@ fn rand_images(spec: &ObsSpec, n: usize, seed: u64) -> Result<Vec<Tensor>> {
             Ok((t * (1.0 - 0.1 * (i as f64 + seed as f64 % 3.0)))?)
         })
         .collect()
+}
+
+/// A narrower trunk (`obs.vision.width`): torchvision's names, every channel count scaled,
+/// features of 8 x width (global average) and the SpatialSoftmax head reading 8 x width maps.
+#[test]
+fn narrow_resnet_keeps_names_and_scales_channels() -> Result<()> {
+    let dev = Device::Cpu;
+    let varmap = VarMap::new();
+    let net = ResNet18::with_width(
+        VisionNorm::GroupNorm,
+        32,
+        VarBuilder::from_varmap(&varmap, DType::F32, &dev),
+    )?;
+    assert_eq!(net.out_channels(), 256);
+    let shapes: HashMap<String, Vec<usize>> = varmap
+        .data()
+        .lock()
+        .map_err(|_| anyhow::anyhow!("varmap lock poisoned"))?
+        .iter()
+        .map(|(k, v)| (k.clone(), v.dims().to_vec()))
+        .collect();
+    // the same 60 torchvision names as the full-width trunk
+    assert_eq!(shapes.len(), 60);
+    assert_eq!(shapes["conv1.weight"], vec![32, 3, 7, 7]);
+    assert_eq!(shapes["layer1.0.conv1.weight"], vec![32, 32, 3, 3]);
+    assert_eq!(shapes["layer2.0.downsample.0.weight"], vec![64, 32, 1, 1]);
+    assert_eq!(shapes["layer4.1.bn2.weight"], vec![256]);
+    let params: usize = shapes.values().map(|s| s.iter().product::<usize>()).sum();
+    // a quarter of torchvision's 11,176,512 trunk parameters (norms scale linearly)
+    assert!(
+        (2_790_000..2_800_000).contains(&params),
+        "width-32 trunk has {params} parameters"
+    );
+    let x = Tensor::rand(0f32, 1.0, (2, 3, 58, 58), &dev)?;
+    let y = net.forward_t(&x, false)?;
+    assert_eq!(y.dims(), &[2, 256]);
+
+    let mut spec = two_camera_spec(
+        PoolHead::SpatialSoftmax {
+            num_keypoints: 16,
+            out_dim: 32,
+        },
+        false,
+    );
+    let mut gap_spec = two_camera_spec(PoolHead::GlobalAvg, false);
+    for s in [&mut spec, &mut gap_spec] {
+        if let Some(v) = s.vision.as_mut() {
+            v.width = 32;
+        }
+    }
+    assert_eq!(gap_spec.feature_dim(), 2 * 256 + 5);
+    let varmap = VarMap::new();
+    let enc = ObsEncoder::new(&spec, VarBuilder::from_varmap(&varmap, DType::F32, &dev))?;
+    assert_eq!(enc.feature_dim(), 2 * 32 + 5);
+    let out = enc.forward_t(
+        &rand_images(&spec, 1, 0)?,
+        Some(&Tensor::zeros((1, 5), DType::F32, &dev)?),
+        false,
+        None,
+    )?;
+    assert_eq!(out.dims(), &[1, 2 * 32 + 5]);
+
+    // a width GroupNorm(C / 16) cannot divide is refused with the parameter's name
+    let err = ResNet18::with_width(
+        VisionNorm::GroupNorm,
+        24,
+        VarBuilder::from_varmap(&VarMap::new(), DType::F32, &dev),
+    )
+    .err()
+    .map(|e| e.to_string())
+    .unwrap_or_default();
+    assert!(err.contains("obs.vision.width"), "{err}");
+    Ok(())
 }
 
 #[test]

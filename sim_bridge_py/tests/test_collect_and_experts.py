@@ -60,6 +60,31 @@ def test_collect_pusht_zarr_layout(tmp_path: Path):
         np.linalg.norm(st[: ends[0] - 1, :2] - act[: ends[0] - 1], axis=1))
 
 
+def test_collect_interrupted_keeps_finished_episodes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    """Ctrl-C during the third episode: the two finished ones are written, the store is complete."""
+    import zarr
+
+    from sim_bridge_py import collect as collect_mod
+
+    calls = {"n": 0}
+    real = collect_mod.run_episode
+
+    def interrupting(*args, **kwargs):  # type: ignore[no-untyped-def]
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(collect_mod, "run_episode", interrupting)
+    out = tmp_path / "pusht.zarr"
+    stats = collect(load_config("pusht"), n_episodes=5, out=out, start_seed=0)
+    assert stats["interrupted"] is True and stats["attempts"] == 2
+    root = zarr.open_group(str(out), mode="r")
+    ends = root["meta"]["episode_ends"][:]
+    assert len(ends) == stats["kept"] and stats["kept"] >= 1
+    assert root["data"]["action"].shape[0] == int(ends[-1])
+
+
 @pytest.mark.robosuite
 def test_collect_lift_robomimic_hdf5_layout(tmp_path: Path):
     import h5py

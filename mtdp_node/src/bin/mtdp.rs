@@ -237,6 +237,15 @@ fn run(cli: Cli) -> Result<()> {
                 stop: Some(stop),
                 progress: !quiet,
             };
+            // Data-parallel workers each take one core: their matrix products run on the
+            // calling thread too (candle reads RAYON_NUM_THREADS at every product).
+            let workers = mtdp::train::planned_workers(&cfg, &opts);
+            if workers > 1 && std::env::var_os("RAYON_NUM_THREADS").is_none() {
+                std::env::set_var("RAYON_NUM_THREADS", "1");
+            }
+            if !quiet {
+                eprintln!("training with {workers} data-parallel worker(s)");
+            }
             let r = mtdp::train::train(&cfg, &opts)?;
             println!(
                 "{} steps ({} epochs) in {}: loss {:.4} -> {:.4}, best val {}, {:.1} samples/s{}",

@@ -71,6 +71,13 @@ pub struct TrainConfig {
     pub val_batches: usize,
     #[serde(default = "d_log")]
     pub log_every_steps: u64,
+    /// Data-parallel workers: each batch is split into this many shards whose forward and
+    /// backward passes run on their own threads (one core each); the gradients are averaged,
+    /// weighted by shard size. 0 (the default) = one per core, at most one per sample. Each
+    /// shard draws its own noise, so the weights depend on this number (not on the machine once
+    /// it is fixed); `--resume` keeps the number the run started with.
+    #[serde(default)]
+    pub workers: usize,
     #[serde(default)]
     pub out_dir: Option<PathBuf>,
 }
@@ -103,6 +110,16 @@ impl TrainConfig {
             ));
         }
         Ok(())
+    }
+
+    /// The number of data-parallel workers a run of this config uses on this machine.
+    pub fn resolved_workers(&self) -> usize {
+        let n = if self.workers == 0 {
+            std::thread::available_parallelism().map_or(1, |n| n.get())
+        } else {
+            self.workers
+        };
+        n.clamp(1, self.batch_size.max(1))
     }
 
     pub fn out_dir(&self) -> PathBuf {

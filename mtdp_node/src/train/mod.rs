@@ -4,7 +4,8 @@
 //! - [`optim`]: AdamW with diffusion_policy's decay groups, gradient clipping.
 //! - [`lr`]: warm-up + cosine learning-rate schedule.
 //! - [`ema`]: the EMA of the weights (the weights that are evaluated and shipped).
-//! - [`trainer`]: the loop: batches, loss, checkpoints, validation, logs, resume, Ctrl-C.
+//! - [`trainer`]: the loop: batches (data-parallel over the cores), loss, checkpoints,
+//!   validation, logs, resume, Ctrl-C.
 //! - [`plot`]: the loss-curve PNG.
 
 pub mod config;
@@ -15,4 +16,4 @@ pub mod plot;
 pub mod trainer;
 
 pub use config::TrainConfig;
-pub use trainer::{train, TrainOptions, TrainSummary};
+pub use trainer::{planned_workers, train, TrainOptions, TrainSummary};

@@ -18,6 +18,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
 
+use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor, Var};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::rngs::StdRng;
@@ -176,9 +177,123 @@ struct Run<'a> {
     epoch: u64,
     batch_in_epoch: usize,
     best_val: Option<f64>,
+    /// Data-parallel workers (see [`TrainConfig::workers`]).
+    workers: usize,
+}
+
+/// What one shard of a step returns: its loss, its sample count, its gradients and the
+/// forward / backward times.
+struct ShardOut {
+    loss: f64,
+    samples: usize,
+    grads: GradStore,
+    t_fwd: f64,
+    t_bwd: f64,
+}
+
+/// Salt of shard `k`'s random streams; shard 0 keeps the step's own streams, so one worker
+/// gives exactly the single-threaded run.
+fn shard_salt(k: usize) -> u64 {
+    (k as u64).wrapping_mul(0xD1B5_4A32_D192_ED03)
+}
+
+/// Splits a batch's sample indices into at most `n` contiguous shards of near-equal size.
+fn shards(idx: &[usize], n: usize) -> Vec<&[usize]> {
+    let n = n.clamp(1, idx.len().max(1));
+    let (q, r) = (idx.len() / n, idx.len() % n);
+    let mut out = Vec::with_capacity(n);
+    let mut s = 0;
+    for k in 0..n {
+        let len = q + usize::from(k < r);
+        out.push(&idx[s..s + len]);
+        s += len;
+    }
+    out
 }
 
 impl Run<'_> {
+    /// Forward and backward of one shard of step `self.step` (on the calling thread).
+    fn shard_step(&self, data: &SequenceDataset, idx: &[usize], k: usize) -> Result<ShardOut> {
+        let cfg = self.cfg;
+        let dev = Device::Cpu;
+        let batch = data.batch(idx)?;
+        let (obs, act) = to_obs_batch(&cfg.policy, &batch, &dev)?;
+        let mut rng = StdRng::seed_from_u64(step_seed(cfg.seed, self.step) ^ shard_salt(k));
+        crate::nn::seed_dropout(step_seed(cfg.seed ^ 0xD0D0, self.step) ^ shard_salt(k));
+        let tp = Instant::now();
+        let loss = self.policy.loss(&obs, &act, &mut rng)?;
+        let loss_v = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        let t_fwd = tp.elapsed().as_secs_f64();
+        if !loss_v.is_finite() {
+            return Err(Error::input(format!(
+                "loss is {loss_v} at step {}: training diverged (lower the learning rate)",
+                self.step
+            )));
+        }
+        let tp = Instant::now();
+        let grads = loss.backward()?;
+        Ok(ShardOut {
+            loss: loss_v,
+            samples: idx.len(),
+            grads,
+            t_fwd,
+            t_bwd: tp.elapsed().as_secs_f64(),
+        })
+    }
+
+    /// Forward and backward of a whole batch, split over the workers: the mean loss and the
+    /// gradients of the mean (each shard's weighted by its share of the samples).
+    fn batch_step(&self, data: &SequenceDataset, idx: &[usize]) -> Result<ShardOut> {
+        let parts = shards(idx, self.workers);
+        if parts.len() == 1 {
+            return self.shard_step(data, idx, 0);
+        }
+        let start = Instant::now();
+        let outs: Vec<Result<ShardOut>> = std::thread::scope(|s| {
+            let handles: Vec<_> = parts
+                .iter()
+                .enumerate()
+                .map(|(k, part)| s.spawn(move || self.shard_step(data, part, k)))
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| {
+                    h.join()
+                        .unwrap_or_else(|_| Err(Error::input("a training worker thread panicked")))
+                })
+                .collect()
+        });
+        let outs: Vec<ShardOut> = outs.into_iter().collect::<Result<_>>()?;
+        let total: usize = outs.iter().map(|o| o.samples).sum();
+        let w = |o: &ShardOut| o.samples as f64 / total as f64;
+        let mut grads = GradStore::default();
+        for var in self.vars.values() {
+            let mut acc: Option<Tensor> = None;
+            for o in &outs {
+                if let Some(g) = o.grads.get(var.as_tensor()) {
+                    let g = (g * w(o))?;
+                    acc = Some(match acc {
+                        Some(a) => (a + g)?,
+                        None => g,
+                    });
+                }
+            }
+            if let Some(a) = acc {
+                grads.insert(var.as_tensor(), a);
+            }
+        }
+        // the slowest shard's forward; "backward" is the rest of the step's wall time (the
+        // shards' backward passes and the gradient reduction)
+        let t_fwd = outs.iter().map(|o| o.t_fwd).fold(0.0, f64::max);
+        Ok(ShardOut {
+            loss: outs.iter().map(|o| o.loss * w(o)).sum(),
+            samples: total,
+            grads,
+            t_fwd,
+            t_bwd: (start.elapsed().as_secs_f64() - t_fwd).max(0.0),
+        })
+    }
+
     fn shipped_weights(&self) -> Result<BTreeMap<String, Tensor>> {
         if self.cfg.use_ema {
             Ok(self.ema.weights.clone())
@@ -233,6 +348,7 @@ impl Run<'_> {
             self.best_val.map(|v| v.to_string()).unwrap_or_default(),
         );
         meta.insert("name".into(), self.cfg.name.clone());
+        meta.insert("workers".into(), self.workers.to_string());
         let path = self.out.join("latest.state.safetensors");
         let tmp = self.out.join("latest.state.safetensors.tmp");
         let data: Vec<(String, Tensor)> = t.into_iter().collect();
@@ -309,6 +425,12 @@ impl Run<'_> {
         self.epoch = get("epoch")?;
         self.batch_in_epoch = get("batch_in_epoch")? as usize;
         self.best_val = meta.get("best_val").and_then(|v| v.parse().ok());
+        // a run continues with the workers it started with (states written before data-parallel
+        // training were single-threaded), so that resuming reproduces a straight run exactly
+        self.workers = meta
+            .get("workers")
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(1);
         Ok(())
     }
 
@@ -342,6 +464,29 @@ impl Run<'_> {
 }
 
 /// Trains the policy described by `cfg`.
+/// The data-parallel workers a run started with `opts` will use: the config's
+/// ([`TrainConfig::resolved_workers`]) for a new run, the saved state's for `--resume` (1 for
+/// states older than data-parallel training). The binary reads this before any tensor work, to
+/// give each worker one core.
+pub fn planned_workers(cfg: &TrainConfig, opts: &TrainOptions) -> usize {
+    if !opts.resume {
+        return cfg.resolved_workers();
+    }
+    let out = opts.out_dir.clone().unwrap_or_else(|| cfg.out_dir());
+    let path = out.join("latest.state.safetensors");
+    let read = || -> Option<usize> {
+        let bytes = std::fs::read(&path).ok()?;
+        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).ok()?;
+        let meta = meta.metadata().clone().unwrap_or_default();
+        Some(
+            meta.get("workers")
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(1),
+        )
+    };
+    read().unwrap_or(1)
+}
+
 pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     let mut cfg = cfg.clone();
     if let Some(d) = &opts.dataset {
@@ -403,6 +548,7 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         epoch: 0,
         batch_in_epoch: 0,
         best_val: None,
+        workers: cfg.resolved_workers(),
     };
     if opts.resume {
         run.load_state()?;
@@ -444,23 +590,13 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
                 stopped = run.step < total_steps;
                 break 'epochs;
             }
-            let batch = data.train.batch(plan.batch(run.batch_in_epoch))?;
-            let (obs, act) = to_obs_batch(&cfg.policy, &batch, &dev)?;
-            let mut rng = StdRng::seed_from_u64(step_seed(cfg.seed, run.step));
-            crate::nn::seed_dropout(step_seed(cfg.seed ^ 0xD0D0, run.step));
-            let tp = Instant::now();
-            let loss = run.policy.loss(&obs, &act, &mut rng)?;
-            let loss_v = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
-            let t_fwd = tp.elapsed().as_secs_f64();
-            if !loss_v.is_finite() {
-                return Err(Error::input(format!(
-                    "loss is {loss_v} at step {}: training diverged (lower the learning rate)",
-                    run.step
-                )));
-            }
-            let tp = Instant::now();
-            let grads = loss.backward()?;
-            let t_bwd = tp.elapsed().as_secs_f64();
+            let ShardOut {
+                loss: loss_v,
+                samples,
+                grads,
+                t_fwd,
+                t_bwd,
+            } = run.batch_step(&data.train, plan.batch(run.batch_in_epoch))?;
             let tp = Instant::now();
             let lr = lr_at(
                 cfg.lr_schedule,
@@ -482,7 +618,7 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
             }
             run.step += 1;
             run.batch_in_epoch += 1;
-            samples_done += batch.len();
+            samples_done += samples;
             if first_loss.is_nan() {
                 first_loss = loss_v;
             }
@@ -552,4 +688,27 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         samples_per_s: samples_done as f64 / t0.elapsed().as_secs_f64().max(1e-9),
         stopped_early: stopped,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{shard_salt, shards};
+
+    #[test]
+    fn shards_cover_the_batch_in_order() {
+        let idx: Vec<usize> = (10..17).collect();
+        let s = shards(&idx, 2);
+        assert_eq!(s, vec![&idx[..4], &idx[4..]]);
+        assert_eq!(shards(&idx, 1), vec![&idx[..]]);
+        // never more shards than samples, never an empty one
+        let s = shards(&idx[..2], 4);
+        assert_eq!(s.len(), 2);
+        assert!(s.iter().all(|p| p.len() == 1));
+        let s = shards(&idx, 3);
+        assert_eq!(s.iter().map(|p| p.len()).collect::<Vec<_>>(), vec![3, 2, 2]);
+        assert_eq!(s.concat(), idx);
+        // shard 0 keeps the single-worker random streams
+        assert_eq!(shard_salt(0), 0);
+        assert_ne!(shard_salt(1), shard_salt(2));
+    }
 }

@@ -44,7 +44,7 @@ pub enum PoolHead {
 }
 
 /// The image encoder.
-#[derive(Serialize, Deserialize, Clone, Debug, PartialEq, Default)]
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 pub struct VisionConfig {
     #[serde(default)]
     pub norm: VisionNorm,
@@ -53,13 +53,38 @@ pub struct VisionConfig {
     /// One ResNet shared by all cameras (else one per camera, as diffusion_policy does).
     #[serde(default)]
     pub share_rgb_model: bool,
+    /// Channels of the ResNet's stem and first stage (torchvision: 64; the four stages have
+    /// width, 2 width, 4 width, 8 width). A narrower trunk (32: a quarter of the FLOPs and
+    /// weights) is what a CPU can train; the weight names stay torchvision's.
+    #[serde(default = "default_width")]
+    pub width: usize,
+}
+
+fn default_width() -> usize {
+    resnet::RESNET18_WIDTH
+}
+
+impl Default for VisionConfig {
+    fn default() -> Self {
+        Self {
+            norm: VisionNorm::default(),
+            pool: PoolHead::default(),
+            share_rgb_model: false,
+            width: default_width(),
+        }
+    }
 }
 
 impl VisionConfig {
+    /// Channels of the trunk's last feature map (512 for torchvision's ResNet-18).
+    pub fn trunk_channels(&self) -> usize {
+        8 * self.width
+    }
+
     /// Features one camera contributes to an observation step.
     pub fn feature_dim(&self) -> usize {
         match &self.pool {
-            PoolHead::GlobalAvg => 512,
+            PoolHead::GlobalAvg => self.trunk_channels(),
             PoolHead::SpatialSoftmax { out_dim, .. } => *out_dim,
         }
     }

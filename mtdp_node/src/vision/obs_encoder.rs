@@ -38,7 +38,7 @@ use candle_nn::VarBuilder;
 use rand::RngCore;
 
 use super::crop::{center_crop, random_crop};
-use super::resnet::{ResNet18, RESNET18_CHANNELS};
+use super::resnet::ResNet18;
 use super::spatial_softmax::SpatialSoftmaxHead;
 use super::{PoolHead, VisionConfig};
 use crate::config::{CameraSpec, ObsSpec};
@@ -60,14 +60,14 @@ struct CameraNet {
 
 impl CameraNet {
     fn new(cfg: &VisionConfig, vb: VarBuilder) -> Result<Self> {
-        let backbone = ResNet18::new(cfg.norm, vb.clone())?;
+        let backbone = ResNet18::with_width(cfg.norm, cfg.width, vb.clone())?;
         let head = match &cfg.pool {
             PoolHead::GlobalAvg => Head::GlobalAvg,
             PoolHead::SpatialSoftmax {
                 num_keypoints,
                 out_dim,
             } => Head::SpatialSoftmax(SpatialSoftmaxHead::new(
-                RESNET18_CHANNELS,
+                backbone.out_channels(),
                 *num_keypoints,
                 *out_dim,
                 vb,

@@ -40,8 +40,11 @@ pub use super::group_norm::GroupNorm;
 use super::VisionNorm;
 use crate::{Error, Result};
 
-/// Channels of the final feature map.
+/// Channels of the final feature map of torchvision's ResNet-18.
 pub const RESNET18_CHANNELS: usize = 512;
+
+/// Channels of torchvision's stem and first stage.
+pub const RESNET18_WIDTH: usize = 64;
 
 /// torchvision's `BasicBlock` (expansion 1).
 #[derive(Clone, Debug)]
@@ -100,17 +103,34 @@ pub struct ResNet18 {
     conv1: Conv2d,
     bn1: GroupNorm,
     layers: Vec<[BasicBlock; 2]>,
+    out_channels: usize,
 }
 
 impl ResNet18 {
     /// Builds (or loads, depending on `vb`) the trunk; `vb` is the prefix under which the
     /// torchvision names live (e.g. `obs_encoder.obs_nets.image`).
     pub fn new(norm: VisionNorm, vb: VarBuilder) -> Result<Self> {
-        let conv1 = Conv2d::new(3, 64, 7, 2, 3, vb.pp("conv1"))?;
-        let bn1 = GroupNorm::for_resnet(norm, 64, vb.pp("bn1"))?;
+        Self::with_width(norm, RESNET18_WIDTH, vb)
+    }
+
+    /// The same structure with `width` channels in the stem and first stage (the stages have
+    /// width, 2 width, 4 width and 8 width channels; torchvision's is 64). Every norm stays
+    /// `GroupNorm(C / 16, C)`, so `width` must be a positive multiple of 16.
+    pub fn with_width(norm: VisionNorm, width: usize, vb: VarBuilder) -> Result<Self> {
+        if width == 0 || !width.is_multiple_of(16) {
+            return Err(Error::config(format!(
+                "obs.vision.width must be a positive multiple of 16 (GroupNorm uses C / 16 \
+                 groups), got {width}"
+            )));
+        }
+        let conv1 = Conv2d::new(3, width, 7, 2, 3, vb.pp("conv1"))?;
+        let bn1 = GroupNorm::for_resnet(norm, width, vb.pp("bn1"))?;
         let mut layers = Vec::with_capacity(4);
-        let mut c_in = 64;
-        for (i, c_out) in [64usize, 128, 256, 512].into_iter().enumerate() {
+        let mut c_in = width;
+        for (i, c_out) in [width, 2 * width, 4 * width, 8 * width]
+            .into_iter()
+            .enumerate()
+        {
             let stride = if i == 0 { 1 } else { 2 };
             let lv = vb.pp(format!("layer{}", i + 1));
             layers.push([
@@ -119,10 +139,20 @@ impl ResNet18 {
             ]);
             c_in = c_out;
         }
-        Ok(Self { conv1, bn1, layers })
+        Ok(Self {
+            conv1,
+            bn1,
+            layers,
+            out_channels: c_in,
+        })
     }
 
-    /// The layer4 feature map (B, 512, h, w) of images (B, 3, H, W); see
+    /// Channels of the layer4 feature map (512 for torchvision's width).
+    pub fn out_channels(&self) -> usize {
+        self.out_channels
+    }
+
+    /// The layer4 feature map (B, 8 width, h, w) of images (B, 3, H, W); see
     /// [`feature_map_size`] for h and w.
     pub fn forward_features(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let (_, c, h, w) = x.dims4().map_err(|_| {
@@ -146,7 +176,7 @@ impl ResNet18 {
         Ok(y)
     }
 
-    /// The global-average-pooled features (B, 512) (torchvision's output with `fc = Identity`).
+    /// The global-average-pooled features (B, 8 width) (torchvision's output with `fc = Identity`).
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         global_avg_pool(&self.forward_features(x, train)?)
     }

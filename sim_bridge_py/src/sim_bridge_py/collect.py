@@ -167,18 +167,24 @@ def collect(
     kept, attempts, failed_seeds = 0, 0, []
     t0 = time.monotonic()
     seed = start_seed
-    while kept < n_episodes and attempts < max_attempts:
-        r = run_episode(env, expert, seed=seed, episode=attempts, max_steps=max_steps or cfg.max_steps,
-                        recorder=buf)
-        attempts += 1
-        if r.success:
-            writer.add(buf)
-            kept += 1
-        else:
-            failed_seeds.append(seed)
-        log.info("seed %d: success=%s steps=%d (kept %d/%d)", seed, r.success, r.steps, kept, n_episodes)
-        seed += 1
+    interrupted = False
+    try:
+        while kept < n_episodes and attempts < max_attempts:
+            r = run_episode(env, expert, seed=seed, episode=attempts, max_steps=max_steps or cfg.max_steps,
+                            recorder=buf)
+            attempts += 1
+            if r.success:
+                writer.add(buf)
+                kept += 1
+            else:
+                failed_seeds.append(seed)
+            log.info("seed %d: success=%s steps=%d (kept %d/%d)", seed, r.success, r.steps, kept, n_episodes)
+            seed += 1
+    except KeyboardInterrupt:
+        # Ctrl-C: the episode in progress is dropped, the ones already kept are written out
+        interrupted = True
+        log.warning("interrupted: closing %s with the %d episode(s) kept so far", out, kept)
     writer.close(kept)
     env.close()
     return {"task": cfg.task, "out": str(out), "kept": kept, "attempts": attempts, "failed_seeds": failed_seeds,
-            "wall_s": round(time.monotonic() - t0, 1)}
+            "interrupted": interrupted, "wall_s": round(time.monotonic() - t0, 1)}
