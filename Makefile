@@ -13,6 +13,9 @@ TASK ?= pusht
 MODEL ?= mtdp
 EPISODES ?= 3
 DEMO_OUT ?= out/demo
+# simulator config of the bridge (default config/sim/$(TASK).yaml); the shipped Lift policy
+# sees 64x64 frames: make demo TASK=lift SIM_CONFIG=config/sim/lift_64.yaml
+SIM_CONFIG ?=
 
 .PHONY: setup venv release demo test test-rust test-python lint bench clean
 
@@ -28,7 +31,8 @@ release:
 	cargo build --release --locked --bins
 
 demo: setup
-	bash scripts/demo.sh --task $(TASK) --model $(MODEL) --episodes $(EPISODES) --out $(DEMO_OUT)
+	bash scripts/demo.sh --task $(TASK) --model $(MODEL) --episodes $(EPISODES) --out $(DEMO_OUT) \
+	  $(if $(SIM_CONFIG),--sim-config $(SIM_CONFIG))
 
 lint: venv
 	cargo fmt --all -- --check

@@ -1,6 +1,9 @@
-# mtdp_node parameters: robosuite lift (image), MTDP, DDPM 100 steps
+# mtdp_node parameters: robosuite lift (agentview + eye-in-hand images at 64x64, eef pose and
+# gripper), MTDP, DDPM 100 steps; the shipped checkpoint is trained by
+# config/train/robosuite_lift_image_mtdp.yaml. The bridge side: config/sim/lift_64.yaml.
 # Start: mtdp_node --ros-args --params-file config/robosuite_lift_mtdp.yaml
 # (or: ros2 run mtdp_node mtdp_node --ros-args --params-file config/robosuite_lift_mtdp.yaml)
+# Episodes: scripts/demo.sh --task lift --sim-config config/sim/lift_64.yaml --episodes 3
 /**:
   ros__parameters:
     checkpoint: checkpoints/robosuite_lift_image_mtdp.safetensors

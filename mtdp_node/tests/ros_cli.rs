@@ -146,6 +146,39 @@ fn ros_cli_shipped_parameter_files_parse() {
     assert!(n >= 12, "{n} parameter files");
 }
 
+/// Every parameter file whose checkpoint ships in the repository matches it: cameras, low-dim
+/// size, action size and sampler resolve against the checkpoint's config (what the node checks
+/// at start-up), so `make demo` / `scripts/demo.sh` start with any of them.
+#[test]
+fn ros_cli_shipped_parameter_files_match_their_checkpoints() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let mut checked = Vec::new();
+    for e in std::fs::read_dir(root.join("config")).unwrap() {
+        let p = e.unwrap().path();
+        if !p.extension().is_some_and(|x| x == "yaml") {
+            continue;
+        }
+        let raw = mtdp::ros::args::read_params_file(&p, "/mtdp_node").unwrap();
+        let mut params = mtdp::ros::params::NodeParams::from_raw(&raw).unwrap();
+        let ckpt = root.join(&params.checkpoint);
+        if !ckpt.exists() {
+            continue;
+        }
+        let policy = mtdp::policy::Policy::load(&ckpt)
+            .unwrap_or_else(|e| panic!("{}: {}: {e}", p.display(), ckpt.display()));
+        params
+            .resolve(policy.config())
+            .unwrap_or_else(|e| panic!("{} against {}: {e}", p.display(), ckpt.display()));
+        checked.push(p.file_name().unwrap().to_string_lossy().into_owned());
+    }
+    for want in ["pusht_lowdim_mtdp.yaml", "pusht_lowdim_dp_transformer.yaml"] {
+        assert!(
+            checked.iter().any(|c| c == want),
+            "{want} not checked: {checked:?}"
+        );
+    }
+}
+
 #[test]
 fn ros_cli_help_lists_every_parameter() {
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_mtdp_node"))
