@@ -155,7 +155,7 @@ fn ros_cli_shipped_parameter_files_match_their_checkpoints() {
     let mut checked = Vec::new();
     for e in std::fs::read_dir(root.join("config")).unwrap() {
         let p = e.unwrap().path();
-        if !p.extension().is_some_and(|x| x == "yaml") {
+        if p.extension().is_none_or(|x| x != "yaml") {
             continue;
         }
         let raw = mtdp::ros::args::read_params_file(&p, "/mtdp_node").unwrap();
