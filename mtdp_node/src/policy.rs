@@ -70,6 +70,10 @@ pub struct Policy {
 /// What stands in for a released candle network.
 struct Released;
 
+/// Why a policy whose candle network was released cannot build its fast copy again.
+const RELEASED_NO_REBUILD: &str =
+    "the candle network was released: the fast copy cannot be rebuilt";
+
 impl NoiseModel for Released {
     fn forward_t(
         &self,
@@ -88,9 +92,7 @@ impl NoiseModel for Released {
         &self,
         _opts: &crate::fast::FastOptions,
     ) -> Result<Option<Box<dyn crate::fast::FastModel>>> {
-        Err(Error::config(
-            "the candle network was released: the fast copy cannot be rebuilt",
-        ))
+        Err(Error::config(RELEASED_NO_REBUILD))
     }
 
     fn released(&self) -> bool {
@@ -246,9 +248,7 @@ impl Policy {
     /// policy keeps the candle path.
     pub fn enable_fast_path(&mut self, opts: Option<crate::fast::FastOptions>) -> Result<bool> {
         if self.reference_released() {
-            return Err(Error::config(
-                "the candle network was released: the fast copy cannot be rebuilt",
-            ));
+            return Err(Error::config(RELEASED_NO_REBUILD));
         }
         if !crate::fast::enabled() {
             self.fast = None;

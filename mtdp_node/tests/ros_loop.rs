@@ -10,7 +10,6 @@ mod ros_common;
 
 use std::time::{Duration, Instant};
 
-use ros2_client::rcl_interfaces::{GetParametersRequest, GetParametersResponse};
 use ros2_client::ParameterValue;
 
 use msg_bridge::msg::diagnostic_msgs::{DiagnosticArray, DiagnosticStatus};
@@ -96,18 +95,7 @@ fn ros_loop_chunks_and_parameters() {
         "sampler",
         "obs_max_age_s",
     ];
-    let resp: GetParametersResponse = peer
-        .call(
-            "/mtdp_node/get_parameters",
-            "rcl_interfaces",
-            "GetParameters",
-            GetParametersRequest {
-                names: names.iter().map(|s| s.to_string()).collect(),
-            },
-            Duration::from_secs(5),
-        )
-        .expect("get_parameters answered");
-    let vals: Vec<ParameterValue> = resp.values.into_iter().map(ParameterValue::from).collect();
+    let vals = peer.get_parameters("/mtdp_node", &names);
     assert_eq!(
         vals,
         vec![

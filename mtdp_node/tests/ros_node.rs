@@ -13,7 +13,6 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use ros2_client::rcl_interfaces::{GetParametersRequest, GetParametersResponse};
 use ros2_client::ParameterValue;
 
 use msg_bridge::msg::sensor_msgs::JointState;
@@ -146,29 +145,18 @@ fn ros_node_serves_a_real_checkpoint() {
     );
 
     // parameters through the rcl_interfaces services
-    let resp: GetParametersResponse = peer
-        .call(
-            "/mtdp_node/get_parameters",
-            "rcl_interfaces",
-            "GetParameters",
-            GetParametersRequest {
-                names: [
-                    "checkpoint",
-                    "sampler",
-                    "num_inference_steps",
-                    "n_action_steps",
-                    "control_rate_hz",
-                    "proprio_topic",
-                    "action_topic",
-                ]
-                .iter()
-                .map(|s| s.to_string())
-                .collect(),
-            },
-            Duration::from_secs(5),
-        )
-        .expect("get_parameters answered");
-    let vals: Vec<ParameterValue> = resp.values.into_iter().map(ParameterValue::from).collect();
+    let vals = peer.get_parameters(
+        "/mtdp_node",
+        &[
+            "checkpoint",
+            "sampler",
+            "num_inference_steps",
+            "n_action_steps",
+            "control_rate_hz",
+            "proprio_topic",
+            "action_topic",
+        ],
+    );
     assert_eq!(
         vals,
         vec![
@@ -232,18 +220,7 @@ fn ros_node_serves_mudp_with_half_precision_weights() {
             .iter()
             .all(|p| p.positions.len() == 2 && p.positions.iter().all(|v| v.is_finite())));
     }
-    let resp: GetParametersResponse = peer
-        .call(
-            "/mtdp_node/get_parameters",
-            "rcl_interfaces",
-            "GetParameters",
-            GetParametersRequest {
-                names: vec!["weights".into(), "threads".into()],
-            },
-            Duration::from_secs(5),
-        )
-        .expect("get_parameters answered");
-    let vals: Vec<ParameterValue> = resp.values.into_iter().map(ParameterValue::from).collect();
+    let vals = peer.get_parameters("/mtdp_node", &["weights", "threads"]);
     assert_eq!(
         vals,
         vec![

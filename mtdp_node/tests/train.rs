@@ -9,7 +9,7 @@ use std::process::Command;
 
 use candle_core::{Device, Tensor};
 use mtdp::policy::{ObsBatch, Policy, PredictOptions};
-use mtdp::train::{train, TrainConfig, TrainOptions};
+use mtdp::train::{planned_workers, train, TrainConfig, TrainOptions};
 
 fn python() -> PathBuf {
     if let Some(p) = std::env::var_os("MTDP_PYTHON") {
@@ -264,6 +264,14 @@ fn data_parallel_resume_continues_exactly() {
         d <= 1e-6,
         "resumed with another config's workers: differs by {d}"
     );
+    // what the CLI reads before training, to give each worker one core
+    let resume = TrainOptions {
+        out_dir: Some(mixed.clone()),
+        resume: true,
+        ..Default::default()
+    };
+    assert_eq!(planned_workers(&one, &resume), 2);
+    assert_eq!(planned_workers(&one, &TrainOptions::default()), 1);
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -79,11 +79,10 @@ fn main() -> ExitCode {
         }
         Err(e) => return config_error(e),
     };
-    let policy = match Policy::load_with(&params.checkpoint, Some(fast)) {
+    let mut policy = match Policy::load_with(&params.checkpoint, Some(fast)) {
         Ok(p) => p,
         Err(e) => return config_error(format!("checkpoint {}: {e}", params.checkpoint.display())),
     };
-    let mut policy = policy;
     if !params.keep_reference_network && policy.fast_model().is_some() {
         // the node predicts one chunk at a time: hold the weights once (the fast copy)
         if let Err(e) = policy.release_reference_network() {

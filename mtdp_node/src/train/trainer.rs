@@ -11,8 +11,8 @@
 //! moments: what `--resume` reads) and `config.yaml` (the config used). With `MTDP_PROFILE`
 //! set, every step prints its forward / backward / optimizer times to stderr.
 
-use std::collections::BTreeMap;
-use std::io::Write;
+use std::collections::{BTreeMap, HashMap};
+use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -338,7 +338,7 @@ impl Run<'_> {
             t.insert(format!("ema.{k}"), v.clone());
         }
         t.extend(self.opt.state_tensors()?);
-        let mut meta: std::collections::HashMap<String, String> = std::collections::HashMap::new();
+        let mut meta: HashMap<String, String> = HashMap::new();
         meta.insert("step".into(), self.step.to_string());
         meta.insert("epoch".into(), self.epoch.to_string());
         meta.insert("batch_in_epoch".into(), self.batch_in_epoch.to_string());
@@ -425,12 +425,7 @@ impl Run<'_> {
         self.epoch = get("epoch")?;
         self.batch_in_epoch = get("batch_in_epoch")? as usize;
         self.best_val = meta.get("best_val").and_then(|v| v.parse().ok());
-        // a run continues with the workers it started with (states written before data-parallel
-        // training were single-threaded), so that resuming reproduces a straight run exactly
-        self.workers = meta
-            .get("workers")
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(1);
+        self.workers = state_workers(&meta);
         Ok(())
     }
 
@@ -463,30 +458,39 @@ impl Run<'_> {
     }
 }
 
-/// Trains the policy described by `cfg`.
+/// The workers a saved run continues with: the ones it started with, so that resuming
+/// reproduces a straight run exactly (states written before data-parallel training were
+/// single-threaded: 1).
+fn state_workers(meta: &HashMap<String, String>) -> usize {
+    meta.get("workers")
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(1)
+}
+
+/// The `__metadata__` of a safetensors file, read from its header alone (not the tensors).
+fn read_header_metadata(path: &Path) -> Option<HashMap<String, String>> {
+    let mut f = std::fs::File::open(path).ok()?;
+    let mut len = [0u8; 8];
+    f.read_exact(&mut len).ok()?;
+    let mut header = vec![0u8; usize::try_from(u64::from_le_bytes(len)).ok()?];
+    f.read_exact(&mut header).ok()?;
+    let mut json: HashMap<String, serde_json::Value> = serde_json::from_slice(&header).ok()?;
+    serde_json::from_value(json.remove("__metadata__")?).ok()
+}
+
 /// The data-parallel workers a run started with `opts` will use: the config's
-/// ([`TrainConfig::resolved_workers`]) for a new run, the saved state's for `--resume` (1 for
-/// states older than data-parallel training). The binary reads this before any tensor work, to
-/// give each worker one core.
+/// ([`TrainConfig::resolved_workers`]) for a new run, the saved state's for `--resume`. The
+/// binary reads this before any tensor work, to give each worker one core.
 pub fn planned_workers(cfg: &TrainConfig, opts: &TrainOptions) -> usize {
     if !opts.resume {
         return cfg.resolved_workers();
     }
     let out = opts.out_dir.clone().unwrap_or_else(|| cfg.out_dir());
-    let path = out.join("latest.state.safetensors");
-    let read = || -> Option<usize> {
-        let bytes = std::fs::read(&path).ok()?;
-        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).ok()?;
-        let meta = meta.metadata().clone().unwrap_or_default();
-        Some(
-            meta.get("workers")
-                .and_then(|v| v.parse().ok())
-                .unwrap_or(1),
-        )
-    };
-    read().unwrap_or(1)
+    read_header_metadata(&out.join("latest.state.safetensors"))
+        .map_or(1, |meta| state_workers(&meta))
 }
 
+/// Trains the policy described by `cfg`.
 pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     let mut cfg = cfg.clone();
     if let Some(d) = &opts.dataset {

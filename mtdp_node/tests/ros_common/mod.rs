@@ -8,6 +8,8 @@ use std::time::{Duration, Instant};
 
 use parking_lot::Mutex;
 use ros2_client::qos::{History, WhenFull};
+use ros2_client::rcl_interfaces::{GetParametersRequest, GetParametersResponse};
+use ros2_client::ParameterValue;
 use ros2_client::{
     Context, Message, MessageTypeName, Name, Node, NodeName, NodeOptions, Publisher, QosProfile,
     ServiceMapping, ServiceTypeName,
@@ -146,6 +148,22 @@ impl Peer {
             }
         }
         None
+    }
+
+    /// The values of `names` from `node`'s `get_parameters` service (rcl_interfaces), in order.
+    pub fn get_parameters(&mut self, node: &str, names: &[&str]) -> Vec<ParameterValue> {
+        let resp: GetParametersResponse = self
+            .call(
+                &format!("{node}/get_parameters"),
+                "rcl_interfaces",
+                "GetParameters",
+                GetParametersRequest {
+                    names: names.iter().map(|s| s.to_string()).collect(),
+                },
+                Duration::from_secs(5),
+            )
+            .expect("get_parameters answered");
+        resp.values.into_iter().map(ParameterValue::from).collect()
     }
 }
 
