@@ -11,6 +11,8 @@ export MUJOCO_GL ?= egl
 # demo options (parameter files in config/)
 TASK ?= pusht
 MODEL ?= mtdp
+# PushT observations: lowdim (keypoints) or image (64x64 camera + agent_pos)
+OBS ?= lowdim
 EPISODES ?= 3
 DEMO_OUT ?= out/demo
 # simulator config of the bridge (default config/sim/$(TASK).yaml); the shipped Lift policy
@@ -31,7 +33,7 @@ release:
 	cargo build --release --locked --bins
 
 demo: setup
-	bash scripts/demo.sh --task $(TASK) --model $(MODEL) --episodes $(EPISODES) --out $(DEMO_OUT) \
+	bash scripts/demo.sh --task $(TASK) --model $(MODEL) --obs $(OBS) --episodes $(EPISODES) --out $(DEMO_OUT) \
 	  $(if $(SIM_CONFIG),--sim-config $(SIM_CONFIG))
 
 lint: venv

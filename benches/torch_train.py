@@ -140,13 +140,14 @@ def bench(model: str, size_name: str, threads: int, steps: int, warmup: int) -> 
     torch.manual_seed(0)
     s = SIZES[size_name]
     net = build(model, s)
-    encoder = image_encoder() if s.image else None
-    both = torch.nn.ModuleList([net] + ([encoder] if encoder is not None else []))
+    # the image config: the encoder (trained with the rest) and the batch of camera frames it sees
+    vision = (image_encoder(), torch.rand(s.batch * TO, 3, IMAGE, IMAGE)) if s.image else None
+    both = torch.nn.ModuleList([net] + ([vision[0]] if vision is not None else []))
     both.train()
     if model == "dp_transformer":
         groups = net.configure_optimizers(learning_rate=1e-4, weight_decay=1e-3, betas=(0.9, 0.95)).param_groups
-        if encoder is not None:
-            groups = groups + [{"params": list(encoder.parameters()), "weight_decay": 1e-6}]
+        if vision is not None:
+            groups = groups + [{"params": list(vision[0].parameters()), "weight_decay": 1e-6}]
         opt = torch.optim.AdamW(groups, lr=1e-4, betas=(0.9, 0.95))
     else:
         opt = torch.optim.AdamW(both.parameters(), lr=1e-4, betas=(0.9, 0.95), weight_decay=1e-3)
@@ -154,12 +155,12 @@ def bench(model: str, size_name: str, threads: int, steps: int, warmup: int) -> 
     sched = DDPMScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", clip_sample=True)
     action = torch.randn(s.batch, s.horizon, ACT)
     obs = torch.randn(s.batch, TO, s.cond)
-    images = torch.rand(s.batch * TO, 3, IMAGE, IMAGE) if s.image else None
     agent_pos = torch.randn(s.batch, TO, AGENT_POS)
     times: list[float] = []
     for i in range(steps + warmup):
         t0 = time.perf_counter()
-        if encoder is not None and images is not None:
+        if vision is not None:
+            encoder, images = vision
             feats = encoder(random_crop(images) * 2.0 - 1.0).reshape(s.batch, TO, FEATURES)
             obs = torch.cat([feats, agent_pos], dim=-1)
         noise = torch.randn_like(action)

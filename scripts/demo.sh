@@ -1,21 +1,23 @@
 #!/usr/bin/env bash
 # The main job: simulated episodes driven by the Rust policy node over ROS 2 topics.
-#   scripts/demo.sh [--task pusht|lift|...] [--model mtdp|mtdp_i|dp_transformer|...]
+#   scripts/demo.sh [--task pusht|lift|...] [--model mtdp|mtdp_i|dp_transformer|...] [--obs lowdim|image]
 #                   [--episodes N] [--params FILE] [--sim-config FILE] [--out DIR] [--seed S]
 #                   [--checkpoint F] [--sampler ddpm|ddim|dpmpp --steps N]
 # --checkpoint / --sampler / --steps override the parameter file (`-p name:=value`).
-# Starts target/release/mtdp_node with config/pusht_lowdim_<model>.yaml (PushT) or
+# Starts target/release/mtdp_node with config/pusht_<obs>_<model>.yaml (PushT; the image policies
+# see 64x64 frames, so --obs image defaults the bridge to config/sim/pusht_64.yaml) or
 # config/robosuite_<task>_<model>.yaml (robosuite tasks) on loopback DDS with a fresh
 # ROS_DOMAIN_ID, runs the simulator bridge (config/sim/<task>.yaml unless --sim-config) for N
 # episodes, prints the results table and writes a rollout video of the first episode under --out.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-task=pusht model=mtdp episodes=3 out=out/demo params="" seed=100000
+task=pusht model=mtdp obs=lowdim episodes=3 out=out/demo params="" seed=100000
 checkpoint="" sampler="" steps="" sim_config=""
 while [ $# -gt 0 ]; do
   case "$1" in
     --task) task=$2; shift 2 ;;
     --model) model=$2; shift 2 ;;
+    --obs) obs=$2; shift 2 ;;
     --episodes) episodes=$2; shift 2 ;;
     --params) params=$2; shift 2 ;;
     --sim-config) sim_config=$2; shift 2 ;;
@@ -28,9 +30,14 @@ while [ $# -gt 0 ]; do
   esac
 done
 if [ -z "$params" ]; then
-  if [ "$task" = pusht ]; then params=config/pusht_lowdim_${model}.yaml
+  if [ "$task" = pusht ]; then params=config/pusht_${obs}_${model}.yaml
   else params=config/robosuite_${task}_${model}.yaml; fi
 fi
+case "$obs" in
+  lowdim) ;;
+  image) if [ "$task" = pusht ] && [ -z "$sim_config" ]; then sim_config=config/sim/pusht_64.yaml; fi ;;
+  *) echo "demo.sh: --obs is lowdim or image, not $obs" >&2; exit 2 ;;
+esac
 sim_args=()
 if [ -n "$sim_config" ]; then
   [ -f "$sim_config" ] || { echo "demo.sh: no simulator config $sim_config (see config/sim/)" >&2; exit 2; }

@@ -74,6 +74,28 @@ fn spawn_node(domain: u16, params: &Path) -> NodeProc {
     NodeProc(child)
 }
 
+/// A node serving `params` on `domain`, and the test's peer there with what every test here
+/// starts from: the action chunks it receives and a `/joint_states` publisher.
+struct Served {
+    peer: Peer,
+    chunks: Log<JointTrajectory>,
+    js: ros2_client::Publisher<JointState>,
+    _node: NodeProc,
+}
+
+fn serve(domain: u16, params: &Path) -> Served {
+    let node = spawn_node(domain, params);
+    let mut peer = Peer::new(domain);
+    let chunks = peer.collect::<JointTrajectory>("/mtdp_node/action_chunk", reliable(10));
+    let js = peer.publisher::<JointState>("/joint_states", best_effort(10));
+    Served {
+        peer,
+        chunks,
+        js,
+        _node: node,
+    }
+}
+
 fn write_params(dir: &Path, ckpt: &Path, extra: &str) -> PathBuf {
     let p = dir.join("node.yaml");
     let names = kp_names().join(", ");
@@ -108,11 +130,13 @@ fn ros_node_serves_a_real_checkpoint() {
     let ckpt = make_checkpoint(&dir, "mtdp", "tiny");
     // large obs_max_age_s so that, without the reset, one fresh step would complete a window
     let params = write_params(&dir, &ckpt, "    obs_max_age_s: 5.0\n");
-    let domain = domain_for(20);
-    let _node = spawn_node(domain, &params);
-    let mut peer = Peer::new(domain);
-    let chunks = peer.collect::<JointTrajectory>("/mtdp_node/action_chunk", reliable(10));
-    let js = peer.publisher::<JointState>("/joint_states", best_effort(10));
+    // the node binding first: dropped (killed) last, after the peer
+    let Served {
+        _node,
+        mut peer,
+        chunks,
+        js,
+    } = serve(domain_for(20), &params);
 
     let t0 = Instant::now();
     publish_steps(&js, 0, 40);
@@ -204,11 +228,13 @@ fn ros_node_serves_mudp_with_half_precision_weights() {
     let dir = tmpdir("mudp_f16");
     let ckpt = make_checkpoint(&dir, "mudp", "tiny");
     let params = write_params(&dir, &ckpt, "    weights: f16\n    threads: 1\n");
-    let domain = domain_for(23);
-    let _node = spawn_node(domain, &params);
-    let mut peer = Peer::new(domain);
-    let chunks = peer.collect::<JointTrajectory>("/mtdp_node/action_chunk", reliable(10));
-    let js = peer.publisher::<JointState>("/joint_states", best_effort(10));
+    // the node binding first: dropped (killed) last, after the peer
+    let Served {
+        _node,
+        mut peer,
+        chunks,
+        js,
+    } = serve(domain_for(23), &params);
     let t0 = Instant::now();
     publish_steps(&js, 0, 30);
     let got = chunks_after(&chunks, t0);
@@ -259,11 +285,12 @@ fn ros_node_latency_benchmark() {
             ),
         )
         .unwrap();
-        let domain = domain_for(40 + k as u32);
-        let _node = spawn_node(domain, &p);
-        let mut peer = Peer::new(domain);
-        let chunks = peer.collect::<JointTrajectory>("/mtdp_node/action_chunk", reliable(10));
-        let js = peer.publisher::<JointState>("/joint_states", best_effort(10));
+        let Served {
+            _node,
+            mut peer,
+            chunks,
+            js,
+        } = serve(domain_for(40 + k as u32), &p);
         let nm: Vec<&str> = names.iter().map(String::as_str).collect();
         let mut lat = Vec::new();
         for rep in 0..reps + 3 {

@@ -60,6 +60,18 @@ def test_collect_pusht_zarr_layout(tmp_path: Path):
         np.linalg.norm(st[: ends[0] - 1, :2] - act[: ends[0] - 1], axis=1))
 
 
+def test_collect_pusht_writes_the_configured_render_size(tmp_path: Path):
+    import zarr
+
+    out = tmp_path / "pusht64.zarr"
+    stats = collect(load_config("pusht", overrides={"env": {"render_size": 64}}), n_episodes=1, out=out, start_seed=0)
+    assert stats["kept"] == 1
+    img = zarr.open_group(str(out), mode="r")["data"]["img"]
+    assert img.shape[1:] == (64, 64, 3) and img.dtype == np.uint8
+    # a rendered frame, not a blank buffer: the grey T, the blue agent and the green goal differ
+    assert len(np.unique(img[0].reshape(-1, 3), axis=0)) > 3
+
+
 def test_collect_interrupted_keeps_finished_episodes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
     """Ctrl-C during the third episode: the two finished ones are written, the store is complete."""
     import zarr

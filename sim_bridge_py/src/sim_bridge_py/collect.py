@@ -58,7 +58,7 @@ class EpisodeBuffer:
 
 
 class ZarrWriter:
-    def __init__(self, path: Path, image_key: str = "top") -> None:
+    def __init__(self, path: Path, image_key: str = "top", image_size: int = 96) -> None:
         import zarr
 
         if path.exists():
@@ -67,8 +67,9 @@ class ZarrWriter:
         data = self.root.create_group("data")
         meta = self.root.create_group("meta")
         self.image_key = image_key
+        self.image_shape = (image_size, image_size, 3)
         self.arrays = {
-            "img": data.zeros("img", shape=(0, 96, 96, 3), chunks=(128, 96, 96, 3), dtype="uint8"),
+            "img": data.zeros("img", shape=(0, *self.image_shape), chunks=(128, *self.image_shape), dtype="uint8"),
             "state": data.zeros("state", shape=(0, 5), chunks=(1024, 5), dtype="float32"),
             "keypoint": data.zeros("keypoint", shape=(0, 9, 2), chunks=(1024, 9, 2), dtype="float32"),
             "action": data.zeros("action", shape=(0, 2), chunks=(1024, 2), dtype="float32"),
@@ -78,8 +79,9 @@ class ZarrWriter:
 
     def add(self, buf: EpisodeBuffer) -> None:
         img = buf.stacked("img/" + self.image_key)
-        if img.shape[1:] != (96, 96, 3):
-            raise ValueError(f"PushT images must be 96x96x3, got {img.shape[1:]}")
+        if img.shape[1:] != self.image_shape:
+            size = "x".join(map(str, self.image_shape))
+            raise ValueError(f"PushT images must be {size} (the config's env.render_size), got {img.shape[1:]}")
         self.arrays["img"].append(img.astype(np.uint8))
         self.arrays["state"].append(buf.stacked("obs/state").astype(np.float32))
         self.arrays["keypoint"].append(buf.stacked("obs/keypoint").astype(np.float32))
@@ -159,7 +161,7 @@ def collect(
     expert = make_expert(cfg.task)
     writer: ZarrWriter | Hdf5Writer
     if cfg.task == "pusht":
-        writer = ZarrWriter(out, image_key=env.camera_names[0])
+        writer = ZarrWriter(out, image_key=env.camera_names[0], image_size=int(cfg.data["env"].get("render_size", 96)))
     else:
         writer = Hdf5Writer(out, env, cfg.task)
     max_attempts = max_attempts or 3 * n_episodes + 10

@@ -1,0 +1,23 @@
+# gym-pusht PushT-v0 rendered at 64x64 (what config/train/pusht_image_small_*.yaml train on: a size two
+# CPU cores can train), otherwise as pusht.yaml
+task: pusht
+control_rate_hz: 10
+max_steps: 300
+env:
+  render_size: 64
+  camera: top
+topics:
+  image: "/{camera}/image_raw"      # one topic per camera, sensor_msgs/Image rgb8
+  state: /joint_states               # sensor_msgs/JointState, named positions
+  action_chunk: /mtdp_node/action_chunk   # trajectory_msgs/JointTrajectory in
+  reset_service: /mtdp_node/reset    # std_srvs/Trigger, called before each episode
+  clock: /clock                      # rosgraph_msgs/Clock, only with --sim-time
+qos:
+  publish: {reliable: true, depth: 5}         # reliable writers match any reader
+  action_chunk: {reliable: false, depth: 10}  # best-effort reader matches any writer
+reset_timeout_s: 2.0
+eval:
+  n_episodes: 50
+  start_seed: 100000
+collect:
+  start_seed: 0
