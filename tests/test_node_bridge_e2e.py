@@ -1,9 +1,10 @@
 """Topic-level end-to-end test: the Rust `mtdp_node` (`$MTDP_NODE_BIN`, default the release
-build; the shipped PushT checkpoint)
-and the Python simulator bridge, as two processes talking ROS 2 over real loopback DDS.
+build; the shipped PushT checkpoints) and the Python simulator bridge, as two processes talking
+ROS 2 over real loopback DDS.
 
-Two short PushT episodes: the episode loop must complete, the reset service must answer, and
-action chunks must arrive at the control rate and be executed (none rejected).
+Two short PushT episodes per shipped PushT policy (keypoints; camera + agent_pos): the episode
+loop must complete, the reset service must answer, and action chunks must arrive at the control
+rate and be executed (none rejected).
 """
 
 from __future__ import annotations
@@ -21,7 +22,11 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 NODE = Path(os.environ.get("MTDP_NODE_BIN", REPO / "target" / "release" / "mtdp_node"))
-PARAMS = REPO / "config" / "pusht_lowdim_mtdp_i.yaml"
+# (node parameter file, simulator config of the bridge or None for config/sim/pusht.yaml)
+POLICIES = {
+    "lowdim": ("config/pusht_lowdim_mtdp_i.yaml", None),
+    "image": ("config/pusht_image_mtdp_i.yaml", "config/sim/pusht_64.yaml"),
+}
 STEPS = 60
 N_ACTION_STEPS = 8
 
@@ -30,15 +35,17 @@ def _domain_id() -> int:
     return 150 + (os.getpid() * 13) % 80
 
 
-@pytest.fixture()
-def node(tmp_path: Path) -> Iterator[dict[str, str]]:
+@pytest.fixture(params=sorted(POLICIES))
+def node(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[tuple[dict[str, str], list[str]]]:
+    """A running node for one shipped policy: (environment of its DDS domain, the bridge's config args)."""
+    params, sim_config = POLICIES[request.param]
     if not NODE.exists():
         pytest.fail(f"{NODE} is missing: run `make setup` (or set MTDP_NODE_BIN)")
     env = dict(os.environ, ROS_DOMAIN_ID=str(_domain_id()), ROS_LOCALHOST_ONLY="1")
     log_path = tmp_path / "node.log"
     with open(log_path, "w") as log:
         proc = subprocess.Popen(
-            [str(NODE), "--ros-args", "--params-file", str(PARAMS), "-p", "num_inference_steps:=10"],
+            [str(NODE), "--ros-args", "--params-file", params, "-p", "num_inference_steps:=10"],
             cwd=REPO,
             env=env,
             stdout=log,
@@ -46,7 +53,7 @@ def node(tmp_path: Path) -> Iterator[dict[str, str]]:
         )
         time.sleep(1.0)
         assert proc.poll() is None, log_path.read_text()
-        yield env
+        yield env, (["--config", sim_config] if sim_config else [])
         proc.send_signal(signal.SIGINT)
         try:
             proc.wait(timeout=10)
@@ -54,14 +61,15 @@ def node(tmp_path: Path) -> Iterator[dict[str, str]]:
             proc.kill()
 
 
-def test_two_pusht_episodes_through_the_node(node: dict[str, str], tmp_path: Path) -> None:
+def test_two_pusht_episodes_through_the_node(node: tuple[dict[str, str], list[str]], tmp_path: Path) -> None:
+    env, sim_args = node
     out = tmp_path / "run"
     cmd = [
         sys.executable, "-m", "sim_bridge_py", "run", "--task", "pusht", "--episodes", "2",
-        "--max-steps", str(STEPS), "--out", str(out), "--wait-for-node", "60",
+        "--max-steps", str(STEPS), "--out", str(out), "--wait-for-node", "60", *sim_args,
     ]
     res = subprocess.run(
-        cmd, check=False, cwd=REPO, env=node, capture_output=True, text=True, timeout=300
+        cmd, check=False, cwd=REPO, env=env, capture_output=True, text=True, timeout=300
     )
     assert res.returncode == 0, res.stdout + res.stderr
     results = json.loads((out / "pusht_node_results.json").read_text())

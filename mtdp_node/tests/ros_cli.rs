@@ -171,7 +171,14 @@ fn ros_cli_shipped_parameter_files_match_their_checkpoints() {
             .unwrap_or_else(|e| panic!("{} against {}: {e}", p.display(), ckpt.display()));
         checked.push(p.file_name().unwrap().to_string_lossy().into_owned());
     }
-    for want in ["pusht_lowdim_mtdp.yaml", "pusht_lowdim_dp_transformer.yaml"] {
+    for want in [
+        "pusht_lowdim_mtdp.yaml",
+        "pusht_lowdim_dp_transformer.yaml",
+        "pusht_image_mtdp.yaml",
+        "pusht_image_mtdp_i.yaml",
+        "pusht_image_dp_transformer.yaml",
+        "robosuite_lift_mtdp.yaml",
+    ] {
         assert!(
             checked.iter().any(|c| c == want),
             "{want} not checked: {checked:?}"
