@@ -80,6 +80,7 @@ struct Served {
     peer: Peer,
     chunks: Log<JointTrajectory>,
     js: ros2_client::Publisher<JointState>,
+    /// Last: fields drop in order, so the node is stopped after the peer is gone.
     _node: NodeProc,
 }
 
@@ -130,17 +131,11 @@ fn ros_node_serves_a_real_checkpoint() {
     let ckpt = make_checkpoint(&dir, "mtdp", "tiny");
     // large obs_max_age_s so that, without the reset, one fresh step would complete a window
     let params = write_params(&dir, &ckpt, "    obs_max_age_s: 5.0\n");
-    // the node binding first: dropped (killed) last, after the peer
-    let Served {
-        _node,
-        mut peer,
-        chunks,
-        js,
-    } = serve(domain_for(20), &params);
+    let mut s = serve(domain_for(20), &params);
 
     let t0 = Instant::now();
-    publish_steps(&js, 0, 40);
-    let got = chunks_after(&chunks, t0);
+    publish_steps(&s.js, 0, 40);
+    let got = chunks_after(&s.chunks, t0);
     // 4 s of observations, chunks of Ta = 8 steps = 0.8 s
     assert!(got.len() >= 3, "{} chunks", got.len());
     for c in &got {
@@ -169,7 +164,7 @@ fn ros_node_serves_a_real_checkpoint() {
     );
 
     // parameters through the rcl_interfaces services
-    let vals = peer.get_parameters(
+    let vals = s.peer.get_parameters(
         "/mtdp_node",
         &[
             "checkpoint",
@@ -196,7 +191,8 @@ fn ros_node_serves_a_real_checkpoint() {
 
     // reset: after it, one fresh step is not enough (To = 2), the second one is
     std::thread::sleep(Duration::from_millis(1000)); // the last chunk runs out
-    let r: TriggerResponse = peer
+    let r: TriggerResponse = s
+        .peer
         .call(
             "/mtdp_node/reset",
             "std_srvs",
@@ -207,16 +203,16 @@ fn ros_node_serves_a_real_checkpoint() {
         .expect("reset answered");
     assert!(r.success);
     let t_reset = Instant::now();
-    publish_steps(&js, 100, 1);
+    publish_steps(&s.js, 100, 1);
     std::thread::sleep(Duration::from_millis(400));
     assert!(
-        chunks_after(&chunks, t_reset).is_empty(),
+        chunks_after(&s.chunks, t_reset).is_empty(),
         "a chunk from one fresh observation"
     );
-    publish_steps(&js, 101, 1);
+    publish_steps(&s.js, 101, 1);
     std::thread::sleep(Duration::from_millis(700));
     assert!(
-        !chunks_after(&chunks, t_reset).is_empty(),
+        !chunks_after(&s.chunks, t_reset).is_empty(),
         "no chunk after two fresh observations"
     );
 }
@@ -228,16 +224,10 @@ fn ros_node_serves_mudp_with_half_precision_weights() {
     let dir = tmpdir("mudp_f16");
     let ckpt = make_checkpoint(&dir, "mudp", "tiny");
     let params = write_params(&dir, &ckpt, "    weights: f16\n    threads: 1\n");
-    // the node binding first: dropped (killed) last, after the peer
-    let Served {
-        _node,
-        mut peer,
-        chunks,
-        js,
-    } = serve(domain_for(23), &params);
+    let mut s = serve(domain_for(23), &params);
     let t0 = Instant::now();
-    publish_steps(&js, 0, 30);
-    let got = chunks_after(&chunks, t0);
+    publish_steps(&s.js, 0, 30);
+    let got = chunks_after(&s.chunks, t0);
     assert!(got.len() >= 2, "{} chunks", got.len());
     for c in &got {
         assert_eq!(c.points.len(), 8);
@@ -246,7 +236,7 @@ fn ros_node_serves_mudp_with_half_precision_weights() {
             .iter()
             .all(|p| p.positions.len() == 2 && p.positions.iter().all(|v| v.is_finite())));
     }
-    let vals = peer.get_parameters("/mtdp_node", &["weights", "threads"]);
+    let vals = s.peer.get_parameters("/mtdp_node", &["weights", "threads"]);
     assert_eq!(
         vals,
         vec![
@@ -285,34 +275,29 @@ fn ros_node_latency_benchmark() {
             ),
         )
         .unwrap();
-        let Served {
-            _node,
-            mut peer,
-            chunks,
-            js,
-        } = serve(domain_for(40 + k as u32), &p);
+        let mut s = serve(domain_for(40 + k as u32), &p);
         let nm: Vec<&str> = names.iter().map(String::as_str).collect();
         let mut lat = Vec::new();
         for rep in 0..reps + 3 {
-            let _: Option<TriggerResponse> = peer.call(
+            let _: Option<TriggerResponse> = s.peer.call(
                 "/mtdp_node/reset",
                 "std_srvs",
                 "Trigger",
                 TriggerRequest::default(),
                 Duration::from_secs(5),
             );
-            let n0 = chunks.lock().len();
-            js.publish(joints(now_ns(), &nm, &vec![0.1; cfg_dim]))
+            let n0 = s.chunks.lock().len();
+            s.js.publish(joints(now_ns(), &nm, &vec![0.1; cfg_dim]))
                 .unwrap();
             std::thread::sleep(Duration::from_millis(100));
             let t = Instant::now();
-            js.publish(joints(now_ns(), &nm, &vec![0.2; cfg_dim]))
+            s.js.publish(joints(now_ns(), &nm, &vec![0.2; cfg_dim]))
                 .unwrap();
             let end = t + Duration::from_secs(10);
-            while chunks.lock().len() == n0 && Instant::now() < end {
+            while s.chunks.lock().len() == n0 && Instant::now() < end {
                 std::thread::sleep(Duration::from_micros(200));
             }
-            let got = chunks.lock().get(n0).map(|(at, _)| *at);
+            let got = s.chunks.lock().get(n0).map(|(at, _)| *at);
             if let Some(at) = got {
                 if rep >= 3 {
                     lat.push(at.duration_since(t).as_secs_f64() * 1e3);

@@ -161,7 +161,7 @@ def collect(
     expert = make_expert(cfg.task)
     writer: ZarrWriter | Hdf5Writer
     if cfg.task == "pusht":
-        writer = ZarrWriter(out, image_key=env.camera_names[0], image_size=int(cfg.data["env"].get("render_size", 96)))
+        writer = ZarrWriter(out, image_key=env.camera_names[0], image_size=env.image_size)
     else:
         writer = Hdf5Writer(out, env, cfg.task)
     max_attempts = max_attempts or 3 * n_episodes + 10

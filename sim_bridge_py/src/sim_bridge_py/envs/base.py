@@ -28,6 +28,7 @@ class SimEnv(abc.ABC):
     control_rate_hz: float = 10.0
     max_steps: int = 300
     camera_names: list[str]
+    image_size: int  # every camera renders image_size x image_size rgb8
     state_names: list[str]
     action_names: list[str]
     action_low: np.ndarray

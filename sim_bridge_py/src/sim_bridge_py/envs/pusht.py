@@ -83,6 +83,7 @@ class PushTSim(SimEnv):
 
         self.max_steps = max_steps
         self.camera = camera
+        self.image_size = render_size
         self.images = images
         self.camera_names = [camera] if images else []
         self.state_names = [f"kp{i}_{c}" for i in range(N_KEYPOINTS) for c in "xy"] + ["agent_x", "agent_y"]
