@@ -19,6 +19,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod dataset;
 pub mod diffusion;
+pub mod engine;
 pub mod error;
 pub mod fast;
 pub mod import_dp;

@@ -53,6 +53,19 @@ pub struct ActionChunk {
     pub action_pred: Tensor,
 }
 
+/// The inputs of one denoising-loss evaluation ([`Policy::training_inputs`]).
+pub struct TrainingInputs {
+    /// (B, To, feature_dim).
+    pub cond: Tensor,
+    /// The noised normalized actions (B, horizon, action_dim).
+    pub noisy: Tensor,
+    /// (B,) u32.
+    pub timesteps: Tensor,
+    /// The noise (epsilon prediction) or the clean actions (sample prediction).
+    pub target: Tensor,
+}
+
+
 /// A policy, ready to predict (and, built over a `VarMap`, to train).
 pub struct Policy {
     cfg: PolicyConfig,
@@ -486,6 +499,24 @@ impl Policy {
         rng: &mut StdRng,
         train: bool,
     ) -> Result<Tensor> {
+        let ti = self.training_inputs(obs, action, rng, train)?;
+        let pred = self
+            .model
+            .forward_t(&ti.noisy, &ti.timesteps, Some(&ti.cond), train)?;
+        Ok((pred - ti.target)?.sqr()?.mean_all()?)
+    }
+
+    /// What one denoising-loss evaluation feeds the network: the encoded condition (with the
+    /// vision encoder's graph while training), the noised normalized actions, the random
+    /// timesteps and the regression target. Draws the noise and timesteps from `rng` (in the
+    /// order [`Self::loss_t`] always has).
+    pub fn training_inputs(
+        &self,
+        obs: &ObsBatch,
+        action: &Tensor,
+        rng: &mut StdRng,
+        train: bool,
+    ) -> Result<TrainingInputs> {
         let cond = self.encode_obs(obs, train, Some(rng))?;
         let naction = self
             .normalizer
@@ -503,13 +534,17 @@ impl Policy {
         let noise = randn(rng, &[b, h, da], &self.device)?;
         let n_t = self.schedule.config().num_train_timesteps;
         let ts: Vec<u32> = (0..b).map(|_| rng.gen_range(0..n_t as u32)).collect();
-        let t = Tensor::from_vec(ts, b, &self.device)?;
-        let noisy = self.schedule.add_noise(&naction, &noise, &t)?;
-        let pred = self.model.forward_t(&noisy, &t, Some(&cond), train)?;
+        let timesteps = Tensor::from_vec(ts, b, &self.device)?;
+        let noisy = self.schedule.add_noise(&naction, &noise, &timesteps)?;
         let target = match self.cfg.schedule.prediction_type {
             PredictionType::Epsilon => noise,
             PredictionType::Sample => naction,
         };
-        Ok((pred - target)?.sqr()?.mean_all()?)
+        Ok(TrainingInputs {
+            cond,
+            noisy,
+            timesteps,
+            target,
+        })
     }
 }

@@ -236,6 +236,7 @@ fn run(cli: Cli) -> Result<()> {
                 resume,
                 stop: Some(stop),
                 progress: !quiet,
+                profile: std::env::var_os("MTDP_PROFILE").is_some(),
             };
             // Data-parallel workers each take one core: their matrix products run on the
             // calling thread too (candle reads RAYON_NUM_THREADS at every product).
@@ -244,7 +245,11 @@ fn run(cli: Cli) -> Result<()> {
                 std::env::set_var("RAYON_NUM_THREADS", "1");
             }
             if !quiet {
-                eprintln!("training with {workers} data-parallel worker(s)");
+                let (engine, precision) = cfg.resolved_engine()?;
+                eprintln!(
+                    "training with {workers} data-parallel worker(s), engine {engine:?}, {} GEMMs",
+                    precision.name()
+                );
             }
             let r = mtdp::train::train(&cfg, &opts)?;
             println!(

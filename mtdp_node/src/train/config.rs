@@ -11,6 +11,7 @@ use super::lr::LrSchedule;
 use super::optim::AdamWConfig;
 use crate::config::PolicyConfig;
 use crate::dataset::DatasetConfig;
+use crate::engine::gemm::{Isa, Precision};
 use crate::normalizer::NormMode;
 use crate::{Error, Result};
 
@@ -80,6 +81,33 @@ pub struct TrainConfig {
     pub workers: usize,
     #[serde(default)]
     pub out_dir: Option<PathBuf>,
+    /// What computes the steps: `fast` (the engine of [`crate::engine`]) or `reference`
+    /// (candle autograd). Absent: fast for the families it trains, else reference.
+    #[serde(default)]
+    pub engine: Option<Engine>,
+    /// The fast engine's GEMM arithmetic: `bf16` (bf16 inputs, f32 accumulation; needs AMX or
+    /// AVX-512 BF16), `f32`, or `auto` (the default: bf16 where the CPU has it, else f32).
+    /// Weights, gradients and optimizer state are f32 either way.
+    #[serde(default)]
+    pub precision: PrecisionChoice,
+}
+
+/// The training engine.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum Engine {
+    Fast,
+    Reference,
+}
+
+/// The `precision` key of a training config.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum PrecisionChoice {
+    #[default]
+    Auto,
+    F32,
+    Bf16,
 }
 
 impl TrainConfig {
@@ -120,6 +148,45 @@ impl TrainConfig {
             self.workers
         };
         n.clamp(1, self.batch_size.max(1))
+    }
+
+    /// The engine and GEMM precision this config trains with on this machine.
+    pub fn resolved_engine(&self) -> Result<(Engine, Precision)> {
+        let supported = super::fast::supports(&self.policy);
+        let engine = match self.engine {
+            Some(Engine::Fast) if !supported => {
+                return Err(Error::config(format!(
+                    "engine: fast does not train the {} family yet; use engine: reference",
+                    self.policy.model.family()
+                )))
+            }
+            Some(e) => e,
+            None if supported => Engine::Fast,
+            None => Engine::Reference,
+        };
+        if engine == Engine::Reference {
+            if self.precision == PrecisionChoice::Bf16 {
+                return Err(Error::config(
+                    "precision: bf16 needs engine: fast (the reference engine trains in f32)",
+                ));
+            }
+            return Ok((engine, Precision::F32));
+        }
+        let precision = match self.precision {
+            PrecisionChoice::F32 => Precision::F32,
+            PrecisionChoice::Bf16 => {
+                super::fast::isa_for(Precision::Bf16)?;
+                Precision::Bf16
+            }
+            PrecisionChoice::Auto => {
+                if Isa::best(Precision::Bf16).is_some() {
+                    Precision::Bf16
+                } else {
+                    Precision::F32
+                }
+            }
+        };
+        Ok((engine, precision))
     }
 
     pub fn out_dir(&self) -> PathBuf {

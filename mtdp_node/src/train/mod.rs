@@ -10,6 +10,7 @@
 
 pub mod config;
 pub mod ema;
+pub mod fast;
 pub mod lr;
 pub mod optim;
 pub mod plot;

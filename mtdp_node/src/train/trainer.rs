@@ -8,8 +8,13 @@
 //! samples_per_s,elapsed_s`), `loss.png`, `latest.safetensors` (the shipped weights: EMA unless
 //! `use_ema: false`), `best.safetensors` (lowest validation loss), `epoch_NNNN.safetensors`
 //! every `checkpoint_every_epochs`, `latest.state.safetensors` (raw weights, EMA, optimizer
-//! moments: what `--resume` reads) and `config.yaml` (the config used). With `MTDP_PROFILE`
-//! set, every step prints its forward / backward / optimizer times to stderr.
+//! moments: what `--resume` reads) and `config.yaml` (the config used). With
+//! [`TrainOptions::profile`] every step prints its forward / backward / optimizer times to
+//! stderr.
+//!
+//! Two engines train the same policies from the same data streams: `reference` (candle
+//! autograd) and `fast` ([`crate::engine`], see [`super::fast`]); the run's metadata records
+//! the engine, the precision and the GEMM path.
 
 use std::collections::{BTreeMap, HashMap};
 use std::io::{Read, Write};
@@ -24,7 +29,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 
+use super::config::Engine;
 use super::ema::Ema;
+use super::fast::FastBackend;
 use super::lr::lr_at;
 use super::optim::AdamW;
 use super::plot::loss_curve;
@@ -45,6 +52,8 @@ pub struct TrainOptions {
     pub stop: Option<Arc<AtomicBool>>,
     /// Draw a progress bar (on stderr).
     pub progress: bool,
+    /// Print every step's forward / backward / optimizer times to stderr.
+    pub profile: bool,
 }
 
 /// What a finished (or stopped) run reports.
@@ -70,7 +79,7 @@ fn step_seed(seed: u64, step: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-fn to_obs_batch(
+pub(crate) fn to_obs_batch(
     policy_cfg: &crate::config::PolicyConfig,
     b: &Batch,
     dev: &Device,
@@ -166,13 +175,33 @@ fn named_vars(vm: &candle_nn::VarMap) -> Result<BTreeMap<String, Var>> {
     Ok(d.iter().map(|(k, v)| (k.clone(), v.clone())).collect())
 }
 
+/// The optimizer state of the engine a run trains on.
+enum EngineState {
+    /// candle autograd, AdamW and EMA over candle tensors.
+    Reference { opt: AdamW, ema: Ema },
+    /// The fast engine (flat buffers).
+    Fast(Box<FastBackend>),
+}
+
+/// What one optimizer step reports.
+struct StepOut {
+    loss: f64,
+    samples: usize,
+    gnorm: f64,
+    decay: f64,
+    t_fwd: f64,
+    t_bwd: f64,
+    t_opt: f64,
+}
+
 struct Run<'a> {
     cfg: &'a TrainConfig,
     out: PathBuf,
     policy: Policy,
     vars: BTreeMap<String, Var>,
-    opt: AdamW,
-    ema: Ema,
+    engine: EngineState,
+    /// `engine`, `precision` and `isa` of this run, as written to its metadata.
+    engine_meta: [(&'static str, String); 3],
     step: u64,
     epoch: u64,
     batch_in_epoch: usize,
@@ -294,14 +323,85 @@ impl Run<'_> {
         })
     }
 
-    fn shipped_weights(&self) -> Result<BTreeMap<String, Tensor>> {
-        if self.cfg.use_ema {
-            Ok(self.ema.weights.clone())
-        } else {
-            self.vars
+    /// One optimizer step on the batch `idx` at learning rate `lr`.
+    fn train_step(&mut self, data: &SequenceDataset, idx: &[usize], lr: f64) -> Result<StepOut> {
+        let step = self.step;
+        let check = |loss: f64| -> Result<()> {
+            if loss.is_finite() {
+                Ok(())
+            } else {
+                Err(Error::input(format!(
+                    "loss is {loss} at step {step}: training diverged (lower the learning \
+                     rate); the last checkpoint and state are kept, --resume continues from them"
+                )))
+            }
+        };
+        if let EngineState::Fast(fast) = &mut self.engine {
+            let parts = shards(idx, self.workers);
+            let seeds: Vec<(u64, u64)> = (0..parts.len())
+                .map(|k| {
+                    (
+                        step_seed(self.cfg.seed, step) ^ shard_salt(k),
+                        step_seed(self.cfg.seed ^ 0xD0D0, step) ^ shard_salt(k),
+                    )
+                })
+                .collect();
+            let st = fast.compute(&self.policy, data, &parts, &seeds)?;
+            check(st.loss)?;
+            let tp = Instant::now();
+            let (gnorm, decay) = fast.apply(lr)?;
+            return Ok(StepOut {
+                loss: st.loss,
+                samples: st.samples,
+                gnorm,
+                decay,
+                t_fwd: st.t_fwd,
+                t_bwd: st.t_bwd,
+                t_opt: tp.elapsed().as_secs_f64(),
+            });
+        }
+        let out = self.batch_step(data, idx)?;
+        check(out.loss)?;
+        let tp = Instant::now();
+        let EngineState::Reference { opt, ema } = &mut self.engine else {
+            unreachable!("the fast engine returned above");
+        };
+        let gnorm = opt.step(&out.grads, lr)?;
+        let decay = ema.update(&self.vars)?;
+        Ok(StepOut {
+            loss: out.loss,
+            samples: out.samples,
+            gnorm,
+            decay,
+            t_fwd: out.t_fwd,
+            t_bwd: out.t_bwd,
+            t_opt: tp.elapsed().as_secs_f64(),
+        })
+    }
+
+    fn raw_weights(&self) -> Result<BTreeMap<String, Tensor>> {
+        match &self.engine {
+            EngineState::Fast(f) => f.raw_weights(),
+            EngineState::Reference { .. } => self
+                .vars
                 .iter()
                 .map(|(k, v)| Ok((k.clone(), v.as_tensor().detach().copy()?)))
-                .collect()
+                .collect(),
+        }
+    }
+
+    fn ema_weights(&self) -> Result<BTreeMap<String, Tensor>> {
+        match &self.engine {
+            EngineState::Fast(f) => f.ema_weights(),
+            EngineState::Reference { ema, .. } => Ok(ema.weights.clone()),
+        }
+    }
+
+    fn shipped_weights(&self) -> Result<BTreeMap<String, Tensor>> {
+        if self.cfg.use_ema {
+            self.ema_weights()
+        } else {
+            self.raw_weights()
         }
     }
 
@@ -314,6 +414,9 @@ impl Run<'_> {
             "train.weights".into(),
             if self.cfg.use_ema { "ema" } else { "raw" }.into(),
         );
+        for (k, v) in self.engine_meta.iter() {
+            m.insert(format!("train.{k}"), v.clone());
+        }
         for (k, v) in extra {
             m.insert((*k).into(), v.clone());
         }
@@ -331,18 +434,30 @@ impl Run<'_> {
     /// Everything `--resume` needs.
     fn save_state(&self) -> Result<()> {
         let mut t = BTreeMap::new();
-        for (k, v) in &self.vars {
-            t.insert(format!("raw.{k}"), v.as_tensor().detach().copy()?);
+        for (k, v) in self.raw_weights()? {
+            t.insert(format!("raw.{k}"), v);
         }
-        for (k, v) in &self.ema.weights {
-            t.insert(format!("ema.{k}"), v.clone());
+        for (k, v) in self.ema_weights()? {
+            t.insert(format!("ema.{k}"), v);
         }
-        t.extend(self.opt.state_tensors()?);
+        let ema_updates = match &self.engine {
+            EngineState::Reference { opt, ema } => {
+                t.extend(opt.state_tensors()?);
+                ema.updates()
+            }
+            EngineState::Fast(f) => {
+                t.extend(f.opt_tensors()?);
+                f.ema_updates()
+            }
+        };
         let mut meta: HashMap<String, String> = HashMap::new();
         meta.insert("step".into(), self.step.to_string());
         meta.insert("epoch".into(), self.epoch.to_string());
         meta.insert("batch_in_epoch".into(), self.batch_in_epoch.to_string());
-        meta.insert("ema_updates".into(), self.ema.updates().to_string());
+        meta.insert("ema_updates".into(), ema_updates.to_string());
+        for (k, v) in self.engine_meta.iter() {
+            meta.insert((*k).into(), v.clone());
+        }
         meta.insert(
             "best_val".into(),
             self.best_val.map(|v| v.to_string()).unwrap_or_default(),
@@ -389,7 +504,37 @@ impl Run<'_> {
                 ),
             ));
         }
+        for key in ["engine", "precision"] {
+            let ours = &self.engine_meta.iter().find(|(k, _)| *k == key).map(|(_, v)| v.clone());
+            // states written before the fast engine existed are the reference engine's, f32
+            let saved = meta.get(key).cloned().unwrap_or_else(|| {
+                if key == "engine" { "reference" } else { "f32" }.to_string()
+            });
+            if ours.as_ref() != Some(&saved) {
+                return Err(Error::checkpoint(
+                    &path,
+                    format!(
+                        "was trained with {key}: {saved}, the config asks for {}: set {key}: \
+                         {saved} to resume it exactly",
+                        ours.clone().unwrap_or_default()
+                    ),
+                ));
+            }
+        }
         let ts = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)?;
+        self.step = get("step")?;
+        self.epoch = get("epoch")?;
+        self.batch_in_epoch = get("batch_in_epoch")? as usize;
+        self.best_val = meta.get("best_val").and_then(|v| v.parse().ok());
+        self.workers = state_workers(&meta);
+        let ema_updates = get("ema_updates")?;
+        let EngineState::Reference { opt, ema } = &mut self.engine else {
+            if let EngineState::Fast(f) = &mut self.engine {
+                f.restore(&ts, self.step, ema_updates)?;
+                f.set_workers(self.workers);
+            }
+            return Ok(());
+        };
         for (k, v) in &self.vars {
             let t = ts.get(&format!("raw.{k}")).ok_or_else(|| {
                 Error::checkpoint(
@@ -409,7 +554,7 @@ impl Run<'_> {
             }
             v.set(t)?;
         }
-        let ema: BTreeMap<String, Tensor> = self
+        let ema_weights: BTreeMap<String, Tensor> = self
             .vars
             .keys()
             .map(|k| {
@@ -419,13 +564,8 @@ impl Run<'_> {
                     .ok_or_else(|| Error::checkpoint(&path, format!("no EMA weight `ema.{k}`")))
             })
             .collect::<Result<_>>()?;
-        self.step = get("step")?;
-        self.ema.restore(ema, get("ema_updates")?);
-        self.opt.load_state(&ts, self.step)?;
-        self.epoch = get("epoch")?;
-        self.batch_in_epoch = get("batch_in_epoch")? as usize;
-        self.best_val = meta.get("best_val").and_then(|v| v.parse().ok());
-        self.workers = state_workers(&meta);
+        ema.restore(ema_weights, ema_updates);
+        opt.load_state(&ts, self.step)?;
         Ok(())
     }
 
@@ -476,6 +616,49 @@ fn read_header_metadata(path: &Path) -> Option<HashMap<String, String>> {
     f.read_exact(&mut header).ok()?;
     let mut json: HashMap<String, serde_json::Value> = serde_json::from_slice(&header).ok()?;
     serde_json::from_value(json.remove("__metadata__")?).ok()
+}
+
+/// The optimizer state of the engine `cfg` asks for, and its metadata (`engine`,
+/// `precision`, `isa`).
+fn build_engine(
+    cfg: &TrainConfig,
+    policy: &Policy,
+    vars: &BTreeMap<String, Var>,
+    workers: usize,
+) -> Result<(EngineState, [(&'static str, String); 3])> {
+    let choice = cfg.resolved_engine()?;
+    Ok(match choice {
+        (Engine::Reference, _) => (
+            EngineState::Reference {
+                opt: AdamW::new(vars.clone(), cfg.optimizer.clone())?,
+                ema: Ema::new(vars, cfg.ema.clone())?,
+            },
+            [
+                ("engine", "reference".into()),
+                ("precision", "f32".into()),
+                ("isa", "candle".into()),
+            ],
+        ),
+        (Engine::Fast, precision) => {
+            let isa = super::fast::isa_for(precision)?;
+            let fast = FastBackend::new(
+                policy,
+                vars,
+                isa,
+                workers,
+                cfg.optimizer.clone(),
+                cfg.ema.clone(),
+            )?;
+            (
+                EngineState::Fast(Box::new(fast)),
+                [
+                    ("engine", "fast".into()),
+                    ("precision", precision.name().into()),
+                    ("isa", isa.name().into()),
+                ],
+            )
+        }
+    })
 }
 
 /// The data-parallel workers a run started with `opts` will use: the config's
@@ -539,20 +722,20 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     let normalizer = fit_normalizer(&cfg, &data.train, &dev)?;
     let (policy, varmap) = Policy::init_trainable(cfg.policy.clone(), normalizer, cfg.seed, &dev)?;
     let vars = named_vars(&varmap)?;
-    let opt = AdamW::new(vars.clone(), cfg.optimizer.clone())?;
-    let ema = Ema::new(&vars, cfg.ema.clone())?;
+    let workers = planned_workers(&cfg, opts);
+    let (engine, engine_meta) = build_engine(&cfg, &policy, &vars, workers)?;
     let mut run = Run {
         cfg: &cfg,
         out: out.clone(),
         policy,
         vars,
-        opt,
-        ema,
+        engine,
+        engine_meta,
         step: 0,
         epoch: 0,
         batch_in_epoch: 0,
         best_val: None,
-        workers: cfg.resolved_workers(),
+        workers,
     };
     if opts.resume {
         run.load_state()?;
@@ -594,14 +777,6 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
                 stopped = run.step < total_steps;
                 break 'epochs;
             }
-            let ShardOut {
-                loss: loss_v,
-                samples,
-                grads,
-                t_fwd,
-                t_bwd,
-            } = run.batch_step(&data.train, plan.batch(run.batch_in_epoch))?;
-            let tp = Instant::now();
             let lr = lr_at(
                 cfg.lr_schedule,
                 cfg.optimizer.lr,
@@ -609,15 +784,22 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
                 cfg.lr_warmup_steps,
                 total_steps,
             );
-            let gnorm = run.opt.step(&grads, lr)?;
-            let decay = run.ema.update(&run.vars)?;
-            if std::env::var_os("MTDP_PROFILE").is_some() {
+            let StepOut {
+                loss: loss_v,
+                samples,
+                gnorm,
+                decay,
+                t_fwd,
+                t_bwd,
+                t_opt,
+            } = run.train_step(&data.train, plan.batch(run.batch_in_epoch), lr)?;
+            if opts.profile {
                 eprintln!(
-                    "step {}: forward {:.0} ms, backward {:.0} ms, optimizer+ema {:.0} ms",
+                    "step {}: forward {:.1} ms, backward {:.1} ms, optimizer+ema {:.1} ms",
                     run.step,
                     t_fwd * 1e3,
                     t_bwd * 1e3,
-                    tp.elapsed().as_secs_f64() * 1e3
+                    t_opt * 1e3
                 );
             }
             run.step += 1;

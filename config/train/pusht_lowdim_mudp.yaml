@@ -1,0 +1,60 @@
+# diffusion_policy's lowdim PushT task (9 keypoints x 2 + agent_pos = 20 values; action 2;
+# horizon 16, To 2, Ta 8) with the mudp network at a CPU size: the DP-UNet of
+# pusht_lowdim_dp_unet.yaml (down_dims 128/256/512, kernel 5, 8 groups, FiLM scale + bias, step
+# embedding 128, obs as global condition: To x 20 = 40) whose down / up stages have a Modulated
+# Attention block (m_self_attention, 4 heads, FFN 4x) as their second block; batch 256.
+# Optimizer as diffusion_policy's UNet workspace: AdamW lr 1e-4, betas 0.95 / 0.999, weight
+# decay 1e-6. The training-throughput row `unet` of `benches/compare.sh --train`.
+# Data: python -m sim_bridge_py collect --task pusht --episodes 200 --out data/pusht_expert_200.zarr
+name: pusht_lowdim_mudp
+seed: 42
+dataset:
+  path: data/pusht_expert_200.zarr
+  layout: pusht_lowdim
+  val_ratio: 0.02
+  seed: 42
+policy:
+  task: pusht_lowdim
+  horizon: 16
+  n_obs_steps: 2
+  n_action_steps: 8
+  action_dim: 2
+  obs:
+    low_dim:
+      - {name: obs, dim: 20}
+  model:
+    family: mudp
+    input_dim: 2
+    global_cond_dim: 40
+    n_obs_steps: 2
+    diffusion_step_embed_dim: 128
+    down_dims: [128, 256, 512]
+    kernel_size: 5
+    n_groups: 8
+    cond_predict_scale: true
+    n_head: 4
+    mlp_ratio: 4
+  schedule:
+    num_train_timesteps: 100
+    beta_schedule: squaredcos_cap_v2
+    clip_sample: true
+    prediction_type: epsilon
+  sampler:
+    kind: ddim
+    num_inference_steps: 16
+    timestep_spacing: leading
+normalizer: limits
+optimizer:
+  lr: 1.0e-4
+  betas: [0.95, 0.999]
+  weight_decay: 1.0e-6
+lr_schedule: cosine
+lr_warmup_steps: 500
+ema:
+  power: 0.75
+  max_value: 0.9999
+batch_size: 256
+num_epochs: 100
+checkpoint_every_epochs: 5
+val_every_epochs: 1
+log_every_steps: 10

@@ -1,0 +1,13 @@
+//! The fast training engine: forward and hand-written backward passes of the networks over
+//! batched GEMM kernels ([`gemm`]), on one flat `f32` parameter buffer ([`params`]).
+//!
+//! The networks are built from a checkpoint's config and tensors by name; the candle modules
+//! of [`crate::model`] stay the reference the engine is tested against (forward and
+//! gradients).
+
+pub mod gemm;
+pub mod ops;
+pub mod params;
+pub mod transformer;
+
+pub mod optim;

@@ -1,0 +1,652 @@
+//! The layers of the engine with their backward passes, side by side, on row-major `f32`
+//! slices: dense layers (over [`super::gemm`]), LayerNorm (plain and adaLN-modulated), GELU,
+//! Mish, SiLU, gated residuals, softmax attention and dropout.
+//!
+//! Conventions: a batch of `b` samples of `l` tokens is `b * l` rows; per-sample vectors
+//! (modulation shift / scale / gate) are `b` rows. Backward functions *add* into parameter
+//! gradients (the caller zeroes them once per step) and *write* input gradients unless they
+//! say otherwise.
+
+use std::ops::Range;
+
+use super::gemm::{gemm, Isa, Trans};
+use super::params::Layout;
+use crate::Result;
+
+/// A dense layer `y = x W^T + b` over weights in the flat buffer (`W` (out, in)).
+#[derive(Clone, Debug)]
+pub struct Dense {
+    w: Range<usize>,
+    b: Option<Range<usize>>,
+    pub inp: usize,
+    pub out: usize,
+}
+
+impl Dense {
+    /// `<prefix>.weight` (out, in) and `<prefix>.bias` (out).
+    pub fn new(l: &Layout, prefix: &str, inp: usize, out: usize) -> Result<Self> {
+        Ok(Self {
+            w: l.range(&format!("{prefix}.weight"), &[out, inp])?,
+            b: Some(l.range(&format!("{prefix}.bias"), &[out])?),
+            inp,
+            out,
+        })
+    }
+
+    /// A weight / bias pair under other names (attention's `in_proj_weight` / `in_proj_bias`).
+    pub fn named(l: &Layout, w: &str, b: &str, inp: usize, out: usize) -> Result<Self> {
+        Ok(Self {
+            w: l.range(w, &[out, inp])?,
+            b: Some(l.range(b, &[out])?),
+            inp,
+            out,
+        })
+    }
+
+    /// Output features `r0 .. r0 + n` of this layer (rows of `W`).
+    pub fn rows(&self, r0: usize, n: usize) -> Self {
+        let ws = self.w.start + r0 * self.inp;
+        Self {
+            w: ws..ws + n * self.inp,
+            b: self
+                .b
+                .as_ref()
+                .map(|b| b.start + r0..b.start + r0 + n),
+            inp: self.inp,
+            out: n,
+        }
+    }
+
+    /// `y` (rows, out) = `x` (rows, in) W^T + b.
+    pub fn forward(&self, isa: Isa, p: &[f32], x: &[f32], rows: usize, y: &mut [f32]) {
+        let (i, o) = (self.inp, self.out);
+        gemm(
+            isa,
+            Trans::N,
+            Trans::T,
+            rows,
+            o,
+            i,
+            x,
+            i,
+            &p[self.w.clone()],
+            i,
+            y,
+            o,
+            false,
+        );
+        if let Some(b) = &self.b {
+            let b = &p[b.clone()];
+            for r in y[..rows * o].chunks_exact_mut(o) {
+                r.iter_mut().zip(b).for_each(|(y, b)| *y += b);
+            }
+        }
+    }
+
+    /// Adds dW += dy^T x and db += sum(dy); writes (or adds, with `acc_dx`) dx = dy W.
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward(
+        &self,
+        isa: Isa,
+        p: &[f32],
+        x: &[f32],
+        dy: &[f32],
+        rows: usize,
+        dx: Option<&mut [f32]>,
+        acc_dx: bool,
+        g: &mut [f32],
+    ) {
+        let (i, o) = (self.inp, self.out);
+        gemm(
+            isa,
+            Trans::T,
+            Trans::N,
+            o,
+            i,
+            rows,
+            dy,
+            o,
+            x,
+            i,
+            &mut g[self.w.clone()],
+            i,
+            true,
+        );
+        if let Some(b) = &self.b {
+            let gb = &mut g[b.clone()];
+            for r in dy[..rows * o].chunks_exact(o) {
+                gb.iter_mut().zip(r).for_each(|(g, d)| *g += d);
+            }
+        }
+        if let Some(dx) = dx {
+            gemm(
+                isa,
+                Trans::N,
+                Trans::N,
+                rows,
+                i,
+                o,
+                dy,
+                o,
+                &p[self.w.clone()],
+                i,
+                dx,
+                i,
+                acc_dx,
+            );
+        }
+    }
+}
+
+/// LayerNorm over rows of width `n`; affine (`weight`, `bias`) or not.
+#[derive(Clone, Debug)]
+pub struct Norm {
+    w: Option<Range<usize>>,
+    b: Option<Range<usize>>,
+    pub n: usize,
+    eps: f32,
+}
+
+/// What a LayerNorm forward keeps for its backward: the normalized rows and 1 / std.
+#[derive(Clone, Debug, Default)]
+pub struct NormTape {
+    pub xhat: Vec<f32>,
+    pub rstd: Vec<f32>,
+}
+
+impl Norm {
+    /// DP's affine LayerNorm (`<prefix>.weight`, `<prefix>.bias`, eps 1e-5).
+    pub fn affine(l: &Layout, prefix: &str, n: usize) -> Result<Self> {
+        Ok(Self {
+            w: Some(l.range(&format!("{prefix}.weight"), &[n])?),
+            b: Some(l.range(&format!("{prefix}.bias"), &[n])?),
+            n,
+            eps: 1e-5,
+        })
+    }
+
+    /// DiT's LayerNorm without affine parameters (eps 1e-6).
+    pub fn plain(n: usize) -> Self {
+        Self {
+            w: None,
+            b: None,
+            n,
+            eps: 1e-6,
+        }
+    }
+
+    /// `y` = LN(`x`) over `rows` rows; keeps x-hat and 1/std in `t`.
+    pub fn forward(&self, p: &[f32], x: &[f32], rows: usize, y: &mut [f32], t: &mut NormTape) {
+        let n = self.n;
+        t.xhat.resize(rows * n, 0.0);
+        t.rstd.resize(rows, 0.0);
+        for r in 0..rows {
+            let xr = &x[r * n..(r + 1) * n];
+            let mean = xr.iter().sum::<f32>() / n as f32;
+            let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n as f32;
+            let rstd = 1.0 / (var + self.eps).sqrt();
+            t.rstd[r] = rstd;
+            let xh = &mut t.xhat[r * n..(r + 1) * n];
+            let yr = &mut y[r * n..(r + 1) * n];
+            for ((h, o), v) in xh.iter_mut().zip(yr.iter_mut()).zip(xr) {
+                *h = (v - mean) * rstd;
+                *o = *h;
+            }
+            if let (Some(w), Some(b)) = (&self.w, &self.b) {
+                let (w, b) = (&p[w.clone()], &p[b.clone()]);
+                for ((o, w), b) in yr.iter_mut().zip(w).zip(b) {
+                    *o = *o * w + b;
+                }
+            }
+        }
+    }
+
+    /// dx from dy (written, or added with `acc`); adds the affine parameters' gradients.
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward(
+        &self,
+        p: &[f32],
+        t: &NormTape,
+        dy: &[f32],
+        rows: usize,
+        dx: &mut [f32],
+        acc: bool,
+        g: &mut [f32],
+        scratch: &mut Vec<f32>,
+    ) {
+        let n = self.n;
+        scratch.resize(n, 0.0);
+        for r in 0..rows {
+            let xh = &t.xhat[r * n..(r + 1) * n];
+            let dyr = &dy[r * n..(r + 1) * n];
+            let dxh = &mut scratch[..];
+            match (&self.w, &self.b) {
+                (Some(w), Some(b)) => {
+                    let w = &p[w.clone()];
+                    for ((d, y), w) in dxh.iter_mut().zip(dyr).zip(w) {
+                        *d = y * w;
+                    }
+                    for ((g, y), h) in g[w_range(&self.w)].iter_mut().zip(dyr).zip(xh) {
+                        *g += y * h;
+                    }
+                    for (g, y) in g[b.clone()].iter_mut().zip(dyr) {
+                        *g += y;
+                    }
+                }
+                _ => dxh.copy_from_slice(dyr),
+            }
+            let (mut s1, mut s2) = (0f32, 0f32);
+            for (d, h) in dxh.iter().zip(xh) {
+                s1 += d;
+                s2 += d * h;
+            }
+            let (m1, m2) = (s1 / n as f32, s2 / n as f32);
+            let rstd = t.rstd[r];
+            let dxr = &mut dx[r * n..(r + 1) * n];
+            for ((o, d), h) in dxr.iter_mut().zip(dxh.iter()).zip(xh) {
+                let v = rstd * (d - m1 - h * m2);
+                if acc {
+                    *o += v;
+                } else {
+                    *o = v;
+                }
+            }
+        }
+    }
+}
+
+fn w_range(r: &Option<Range<usize>>) -> Range<usize> {
+    r.clone().unwrap_or(0..0)
+}
+
+/// `h = h * (1 + scale_s) + shift_s` in place, sample `s` owning rows `s*l .. (s+1)*l`;
+/// `m` (b, k*n) holds the modulation chunks, `shift` / `scale` are chunk indices.
+pub fn modulate(h: &mut [f32], b: usize, l: usize, n: usize, m: &[f32], mk: usize, shift: usize, scale: usize) {
+    for s in 0..b {
+        let mrow = &m[s * mk * n..(s + 1) * mk * n];
+        let (sh, sc) = (&mrow[shift * n..(shift + 1) * n], &mrow[scale * n..(scale + 1) * n]);
+        for r in h[s * l * n..(s + 1) * l * n].chunks_exact_mut(n) {
+            for ((v, a), c) in r.iter_mut().zip(sh).zip(sc) {
+                *v = *v * (1.0 + c) + a;
+            }
+        }
+    }
+}
+
+/// Backward of [`modulate`]: `xn` is the un-modulated input (LN output), `dh` the gradient of
+/// the modulated output; adds dshift / dscale into `dm`, turns `dh` into d(xn) in place.
+#[allow(clippy::too_many_arguments)]
+pub fn modulate_backward(
+    dh: &mut [f32],
+    xn: &[f32],
+    b: usize,
+    l: usize,
+    n: usize,
+    m: &[f32],
+    dm: &mut [f32],
+    mk: usize,
+    shift: usize,
+    scale: usize,
+) {
+    for s in 0..b {
+        let base = s * mk * n;
+        for r in 0..l {
+            let off = (s * l + r) * n;
+            for j in 0..n {
+                let d = dh[off + j];
+                dm[base + shift * n + j] += d;
+                dm[base + scale * n + j] += d * xn[off + j];
+                dh[off + j] = d * (1.0 + m[base + scale * n + j]);
+            }
+        }
+    }
+}
+
+/// `x += gate_s * h` (gate chunk `gate` of `m`), or `x += h` without a gate.
+pub fn residual(x: &mut [f32], h: &[f32], b: usize, l: usize, n: usize, gate: Option<(&[f32], usize, usize)>) {
+    match gate {
+        None => x.iter_mut().zip(h).for_each(|(a, b)| *a += b),
+        Some((m, mk, gi)) => {
+            for s in 0..b {
+                let g = &m[s * mk * n + gi * n..s * mk * n + (gi + 1) * n];
+                let off = s * l * n;
+                for (xr, hr) in x[off..off + l * n]
+                    .chunks_exact_mut(n)
+                    .zip(h[off..off + l * n].chunks_exact(n))
+                {
+                    for ((a, b), g) in xr.iter_mut().zip(hr).zip(g) {
+                        *a += g * b;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Backward of a gated residual: d(h) = dx * gate into `dh`, dgate += sum(dx * h) into `dm`.
+#[allow(clippy::too_many_arguments)]
+pub fn gate_backward(
+    dx: &[f32],
+    h: &[f32],
+    b: usize,
+    l: usize,
+    n: usize,
+    m: &[f32],
+    dm: &mut [f32],
+    mk: usize,
+    gi: usize,
+    dh: &mut [f32],
+) {
+    for s in 0..b {
+        let gofs = s * mk * n + gi * n;
+        for r in 0..l {
+            let off = (s * l + r) * n;
+            for j in 0..n {
+                dm[gofs + j] += dx[off + j] * h[off + j];
+                dh[off + j] = dx[off + j] * m[gofs + j];
+            }
+        }
+    }
+}
+
+/// erf to within 1.2e-7 (Numerical Recipes' erfc Chebyshev fit), in f64 for the backward's
+/// sake; GELU is a small part of a step.
+fn erf(x: f32) -> f32 {
+    let z = (x as f64).abs();
+    let t = 1.0 / (1.0 + 0.5 * z);
+    let r = t
+        * (-z * z - 1.265_512_23
+            + t * (1.000_023_68
+                + t * (0.374_091_96
+                    + t * (0.096_784_18
+                        + t * (-0.186_288_06
+                            + t * (0.278_868_07
+                                + t * (-1.135_203_98
+                                    + t * (1.488_515_87 + t * (-0.822_152_23 + t * 0.170_872_77)))))))))
+            .exp();
+    let v = 1.0 - r;
+    (if x >= 0.0 { v } else { -v }) as f32
+}
+
+/// Exact (erf) GELU: `y = gelu(x)`.
+pub fn gelu(x: &[f32], y: &mut [f32]) {
+    for (o, &v) in y.iter_mut().zip(x) {
+        *o = 0.5 * v * (1.0 + erf(v * std::f32::consts::FRAC_1_SQRT_2));
+    }
+}
+
+/// `dx = dy * gelu'(x)` (in place on `d`).
+pub fn gelu_backward(x: &[f32], d: &mut [f32]) {
+    const INV_SQRT_2PI: f32 = 0.398_942_3;
+    for (g, &v) in d.iter_mut().zip(x) {
+        let cdf = 0.5 * (1.0 + erf(v * std::f32::consts::FRAC_1_SQRT_2));
+        let pdf = INV_SQRT_2PI * (-0.5 * v * v).exp();
+        *g *= cdf + v * pdf;
+    }
+}
+
+fn softplus(x: f32) -> f32 {
+    if x > 20.0 {
+        x
+    } else {
+        x.exp().ln_1p()
+    }
+}
+
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// Mish, `x * tanh(softplus(x))`.
+pub fn mish(x: &[f32], y: &mut [f32]) {
+    for (o, &v) in y.iter_mut().zip(x) {
+        *o = v * softplus(v).tanh();
+    }
+}
+
+/// `d *= mish'(x)`.
+pub fn mish_backward(x: &[f32], d: &mut [f32]) {
+    for (g, &v) in d.iter_mut().zip(x) {
+        let t = softplus(v).tanh();
+        *g *= t + v * (1.0 - t * t) * sigmoid(v);
+    }
+}
+
+/// SiLU, `x * sigmoid(x)`.
+pub fn silu(x: &[f32], y: &mut [f32]) {
+    for (o, &v) in y.iter_mut().zip(x) {
+        *o = v * sigmoid(v);
+    }
+}
+
+/// `d *= silu'(x)`.
+pub fn silu_backward(x: &[f32], d: &mut [f32]) {
+    for (g, &v) in d.iter_mut().zip(x) {
+        let s = sigmoid(v);
+        *g *= s * (1.0 + v * (1.0 - s));
+    }
+}
+
+/// An additive attention mask (0 or -inf), `l x s`, row-major.
+pub type Mask = Vec<f32>;
+
+/// Shapes of one multi-head attention call over a batch.
+#[derive(Clone, Copy, Debug)]
+pub struct AttnShape {
+    pub b: usize,
+    /// Query tokens per sample.
+    pub l: usize,
+    /// Key / value tokens per sample.
+    pub s: usize,
+    pub heads: usize,
+    /// Width of all heads together.
+    pub e: usize,
+}
+
+/// Softmax attention: `q` rows (b*l) with row stride `qs`, `k` / `v` rows (b*s) with strides
+/// `ks` / `vs` (so q, k, v may be column ranges of one projection); heads are contiguous
+/// column blocks of width e / heads. Writes `y` (b*l, e) and the probabilities `p`
+/// (b, heads, l, s), after dropout when `drop` is given (its keep-scaled mask, same shape).
+#[allow(clippy::too_many_arguments)]
+pub fn attention(
+    sh: AttnShape,
+    q: &[f32],
+    qs: usize,
+    k: &[f32],
+    ks: usize,
+    v: &[f32],
+    vs: usize,
+    mask: Option<&[f32]>,
+    p: &mut Vec<f32>,
+    drop: Option<&[f32]>,
+    y: &mut [f32],
+) {
+    let AttnShape { b, l, s, heads, e } = sh;
+    let d = e / heads;
+    let scale = 1.0 / (d as f32).sqrt();
+    p.resize(b * heads * l * s, 0.0);
+    for bi in 0..b {
+        for h in 0..heads {
+            for i in 0..l {
+                let qr = &q[(bi * l + i) * qs + h * d..][..d];
+                let pr = &mut p[((bi * heads + h) * l + i) * s..][..s];
+                let mut mx = f32::NEG_INFINITY;
+                for j in 0..s {
+                    let kr = &k[(bi * s + j) * ks + h * d..][..d];
+                    let mut acc = 0f32;
+                    for (a, c) in qr.iter().zip(kr) {
+                        acc += a * c;
+                    }
+                    let mut sc = acc * scale;
+                    if let Some(m) = mask {
+                        sc += m[i * s + j];
+                    }
+                    pr[j] = sc;
+                    mx = mx.max(sc);
+                }
+                let mut sum = 0f32;
+                for v in pr.iter_mut() {
+                    *v = (*v - mx).exp();
+                    sum += *v;
+                }
+                let inv = 1.0 / sum;
+                pr.iter_mut().for_each(|v| *v *= inv);
+                let yr = &mut y[(bi * l + i) * e + h * d..][..d];
+                yr.iter_mut().for_each(|v| *v = 0.0);
+                let dr = drop.map(|m| &m[((bi * heads + h) * l + i) * s..][..s]);
+                for j in 0..s {
+                    let pj = match dr {
+                        Some(m) => pr[j] * m[j],
+                        None => pr[j],
+                    };
+                    if pj == 0.0 {
+                        continue;
+                    }
+                    let vr = &v[(bi * s + j) * vs + h * d..][..d];
+                    for (o, c) in yr.iter_mut().zip(vr) {
+                        *o += pj * c;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Backward of [`attention`]: from `dy` (b*l, e) writes `dq` (b*l, e) and adds d(k) / d(v)
+/// into `dkv` (b*s, 2e: k in the first e columns, v in the last); `p` are the probabilities
+/// before dropout, `drop` the same mask.
+#[allow(clippy::too_many_arguments)]
+pub fn attention_backward(
+    sh: AttnShape,
+    q: &[f32],
+    qs: usize,
+    k: &[f32],
+    ks: usize,
+    v: &[f32],
+    vs: usize,
+    p: &[f32],
+    drop: Option<&[f32]>,
+    dy: &[f32],
+    dq: &mut [f32],
+    dkv: &mut [f32],
+    scratch: &mut Vec<f32>,
+) {
+    let AttnShape { b, l, s, heads, e } = sh;
+    let d = e / heads;
+    let scale = 1.0 / (d as f32).sqrt();
+    scratch.resize(s, 0.0);
+    for bi in 0..b {
+        for h in 0..heads {
+            for i in 0..l {
+                let pr = &p[((bi * heads + h) * l + i) * s..][..s];
+                let dr = drop.map(|m| &m[((bi * heads + h) * l + i) * s..][..s]);
+                let dyr = &dy[(bi * l + i) * e + h * d..][..d];
+                // dP_dropped[j] = dy . v_j ; dv_j += p_dropped[j] * dy
+                let dp = &mut scratch[..];
+                for j in 0..s {
+                    let vr = &v[(bi * s + j) * vs + h * d..][..d];
+                    let mut acc = 0f32;
+                    for (a, c) in dyr.iter().zip(vr) {
+                        acc += a * c;
+                    }
+                    let keep = dr.map_or(1.0, |m| m[j]);
+                    dp[j] = acc * keep;
+                    let pj = pr[j] * keep;
+                    if pj != 0.0 {
+                        let dvr = &mut dkv[(bi * s + j) * 2 * e + e + h * d..][..d];
+                        for (o, g) in dvr.iter_mut().zip(dyr) {
+                            *o += pj * g;
+                        }
+                    }
+                }
+                let dot: f32 = dp.iter().zip(pr).map(|(a, c)| a * c).sum();
+                let qr = &q[(bi * l + i) * qs + h * d..][..d];
+                let dqr = &mut dq[(bi * l + i) * e + h * d..][..d];
+                dqr.iter_mut().for_each(|v| *v = 0.0);
+                for j in 0..s {
+                    let ds = pr[j] * (dp[j] - dot) * scale;
+                    if ds == 0.0 {
+                        continue;
+                    }
+                    let kr = &k[(bi * s + j) * ks + h * d..][..d];
+                    for (o, c) in dqr.iter_mut().zip(kr) {
+                        *o += ds * c;
+                    }
+                    let dkr = &mut dkv[(bi * s + j) * 2 * e + h * d..][..d];
+                    for (o, c) in dkr.iter_mut().zip(qr) {
+                        *o += ds * c;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// A small, fast, seedable generator for dropout masks (splitmix64).
+#[derive(Clone, Debug)]
+pub struct MaskRng(u64);
+
+impl MaskRng {
+    pub fn new(seed: u64) -> Self {
+        Self(seed)
+    }
+
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    /// Fills `m` with a keep-scaled dropout mask: `1 / (1 - p)` with probability `1 - p`, else 0.
+    pub fn fill(&mut self, m: &mut Vec<f32>, n: usize, p: f64) {
+        m.resize(n, 0.0);
+        let keep = 1.0 - p;
+        let thr = (keep * (1u64 << 32) as f64) as u64;
+        let sc = (1.0 / keep) as f32;
+        let mut i = 0;
+        while i < n {
+            let r = self.next();
+            for half in [r & 0xFFFF_FFFF, r >> 32] {
+                if i < n {
+                    m[i] = if half < thr { sc } else { 0.0 };
+                    i += 1;
+                }
+            }
+        }
+    }
+}
+
+/// `x *= mask` element-wise.
+pub fn apply_mask(x: &mut [f32], mask: &[f32]) {
+    x.iter_mut().zip(mask).for_each(|(a, m)| *a *= m);
+}
+
+/// DP's sinusoidal timestep embedding, `[sin(t f_i), cos(t f_i)]`, into `y` (b, dim).
+pub fn time_embedding(t: &[f32], dim: usize, y: &mut [f32]) {
+    let half = dim / 2;
+    let scale = (10000f64).ln() / (half.max(2) - 1) as f64;
+    for (bi, &tv) in t.iter().enumerate() {
+        for i in 0..half {
+            let f = (-(i as f64) * scale).exp() as f32;
+            let a = tv * f;
+            y[bi * dim + i] = a.sin();
+            y[bi * dim + half + i] = a.cos();
+        }
+    }
+}
+
+/// Additive causal mask (t, t).
+pub fn causal_mask(t: usize) -> Mask {
+    (0..t)
+        .flat_map(|i| (0..t).map(move |j| if j <= i { 0.0 } else { f32::NEG_INFINITY }))
+        .collect()
+}
+
+/// DP's memory mask (t, s): token i sees condition token j iff i + 1 >= j.
+pub fn memory_mask(t: usize, s: usize) -> Mask {
+    (0..t)
+        .flat_map(|i| (0..s).map(move |j| if i + 1 >= j { 0.0 } else { f32::NEG_INFINITY }))
+        .collect()
+}

@@ -1,0 +1,355 @@
+//! The training step on the fast engine ([`crate::engine`]): the network's forward and
+//! backward on the engine's kernels, AdamW and the EMA fused over one flat buffer.
+//!
+//! The data side is shared with the reference engine: [`Policy::training_inputs`] draws the
+//! same noise and timesteps from the same per-step streams, so both engines see identical
+//! batches. An image policy's vision encoder still runs on candle autograd: the engine hands
+//! back d(cond), and the encoder's gradients come from one backward of `sum(cond * dcond)`.
+
+use std::collections::{BTreeMap, HashMap};
+use std::ops::Range;
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor, Var};
+use rand::rngs::StdRng;
+use rand::SeedableRng;
+
+use crate::dataset::sequence::SequenceDataset;
+use crate::engine::gemm::{Isa, Precision};
+use crate::engine::ops::MaskRng;
+use crate::engine::optim::{FlatAdamW, FlatEma};
+use crate::engine::params::Layout;
+use crate::engine::transformer::{Input, Tape, TransformerNet};
+use crate::policy::Policy;
+use crate::train::ema::EmaConfig;
+use crate::train::optim::AdamWConfig;
+use crate::{Error, Result};
+
+/// One data-parallel worker's buffers, kept across steps.
+struct Worker {
+    tape: Tape,
+    grads: Vec<f32>,
+}
+
+/// What a step of the fast engine reports.
+pub(crate) struct FastStep {
+    pub loss: f64,
+    pub samples: usize,
+    pub t_fwd: f64,
+    pub t_bwd: f64,
+}
+
+/// The fast engine's training state: parameters, gradients, optimizer moments and EMA in
+/// flat buffers of one [`Layout`].
+pub(crate) struct FastBackend {
+    net: TransformerNet,
+    layout: Layout,
+    pub isa: Isa,
+    params: Vec<f32>,
+    grads: Vec<f32>,
+    opt: FlatAdamW,
+    ema: FlatEma,
+    workers: Vec<Worker>,
+    /// The vision encoder's variables (trained through candle) and their ranges.
+    vision: Vec<(Range<usize>, Var)>,
+}
+
+/// Whether the fast engine trains `policy`'s network family.
+pub(crate) fn supports(cfg: &crate::config::PolicyConfig) -> bool {
+    !matches!(
+        cfg.model,
+        crate::model::ModelConfig::DpUnet(_) | crate::model::ModelConfig::Mudp(_)
+    )
+}
+
+/// The GEMM path of `precision` on this machine, or why there is none.
+pub(crate) fn isa_for(precision: Precision) -> Result<Isa> {
+    Isa::best(precision).ok_or_else(|| {
+        Error::config(format!(
+            "precision: {} needs AMX or AVX-512 BF16, which this CPU does not have \
+             (use precision: auto to train in f32 where bf16 is missing)",
+            precision.name()
+        ))
+    })
+}
+
+fn tensor_values(t: &Tensor) -> Result<Vec<f32>> {
+    Ok(t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?)
+}
+
+impl FastBackend {
+    /// The engine over the initial values of `vars` (the same initialisation as the
+    /// reference engine's).
+    pub fn new(
+        policy: &Policy,
+        vars: &BTreeMap<String, Var>,
+        isa: Isa,
+        workers: usize,
+        adam: AdamWConfig,
+        ema: EmaConfig,
+    ) -> Result<Self> {
+        let shapes: Vec<(String, Vec<usize>)> = vars
+            .iter()
+            .map(|(k, v)| (k.clone(), v.dims().to_vec()))
+            .collect();
+        let layout = Layout::new(shapes.iter().map(|(k, s)| (k.as_str(), s.as_slice())));
+        let net = TransformerNet::new(&policy.config().model, &layout)?.ok_or_else(|| {
+            Error::config(format!(
+                "engine: fast does not train the {} family yet; use engine: reference",
+                policy.config().model.family()
+            ))
+        })?;
+        let mut params = vec![0f32; layout.len()];
+        let mut vision = vec![];
+        for s in layout.slots() {
+            let v = &vars[&s.name];
+            params[s.range.clone()].copy_from_slice(&tensor_values(v.as_tensor())?);
+            if s.name.starts_with("obs_encoder.") {
+                vision.push((s.range.clone(), v.clone()));
+            }
+        }
+        let opt = FlatAdamW::new(&layout, adam);
+        let ema = FlatEma::new(&params, ema);
+        Ok(Self {
+            grads: vec![0.0; layout.len()],
+            workers: (0..workers.max(1))
+                .map(|_| Worker {
+                    tape: Tape::default(),
+                    grads: vec![0.0; layout.len()],
+                })
+                .collect(),
+            net,
+            layout,
+            isa,
+            params,
+            opt,
+            ema,
+            vision,
+        })
+    }
+
+    /// Forward and backward of one batch split over the workers (`shards`); shard `k` draws
+    /// its noise from `StdRng(seed_k)` and its dropout masks from `drop_seed_k`.
+    pub fn compute(
+        &mut self,
+        policy: &Policy,
+        data: &SequenceDataset,
+        shards: &[&[usize]],
+        seeds: &[(u64, u64)],
+    ) -> Result<FastStep> {
+        let start = Instant::now();
+        let (net, params, isa, vision) = (&self.net, &self.params, self.isa, &self.vision);
+        let outs: Vec<Result<(f64, usize, f64)>> = std::thread::scope(|s| {
+            let handles: Vec<_> = self
+                .workers
+                .iter_mut()
+                .zip(shards)
+                .zip(seeds)
+                .map(|((w, idx), &seed)| {
+                    s.spawn(move || shard(net, params, isa, vision, policy, data, idx, seed, w))
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| {
+                    h.join()
+                        .unwrap_or_else(|_| Err(Error::input("a training worker thread panicked")))
+                })
+                .collect()
+        });
+        let outs: Vec<(f64, usize, f64)> = outs.into_iter().collect::<Result<_>>()?;
+        let total: usize = outs.iter().map(|o| o.1).sum();
+        self.grads.iter_mut().for_each(|g| *g = 0.0);
+        let mut loss = 0.0;
+        for (w, o) in self.workers.iter().zip(&outs) {
+            let wt = (o.1 as f64 / total.max(1) as f64) as f32;
+            loss += o.0 * o.1 as f64 / total.max(1) as f64;
+            self.grads
+                .iter_mut()
+                .zip(&w.grads)
+                .for_each(|(g, x)| *g += wt * x);
+        }
+        let t_fwd = outs.iter().map(|o| o.2).fold(0.0, f64::max);
+        Ok(FastStep {
+            loss,
+            samples: total,
+            t_fwd,
+            t_bwd: (start.elapsed().as_secs_f64() - t_fwd).max(0.0),
+        })
+    }
+
+    /// AdamW and the EMA update; returns (gradient norm, EMA decay).
+    pub fn apply(&mut self, lr: f64) -> Result<(f64, f64)> {
+        let norm = self.opt.step(&mut self.params, &self.grads, lr)?;
+        let decay = self.ema.update(&self.params);
+        self.sync_vision()?;
+        Ok((norm, decay))
+    }
+
+    /// Copies the vision encoder's parameters into its candle variables.
+    fn sync_vision(&self) -> Result<()> {
+        for (r, v) in &self.vision {
+            v.set(&Tensor::from_slice(
+                &self.params[r.clone()],
+                v.dims(),
+                &Device::Cpu,
+            )?)?;
+        }
+        Ok(())
+    }
+
+    fn tensors(&self, buf: &[f32], prefix: &str) -> Result<BTreeMap<String, Tensor>> {
+        self.layout
+            .slots()
+            .iter()
+            .map(|s| {
+                Ok((
+                    format!("{prefix}{}", s.name),
+                    Tensor::from_slice(&buf[s.range.clone()], s.shape.as_slice(), &Device::Cpu)?,
+                ))
+            })
+            .collect()
+    }
+
+    pub fn raw_weights(&self) -> Result<BTreeMap<String, Tensor>> {
+        self.tensors(&self.params, "")
+    }
+
+    pub fn ema_weights(&self) -> Result<BTreeMap<String, Tensor>> {
+        self.tensors(&self.ema.weights, "")
+    }
+
+    pub fn ema_updates(&self) -> u64 {
+        self.ema.updates
+    }
+
+    /// The optimizer moments, named as the reference engine names them.
+    pub fn opt_tensors(&self) -> Result<BTreeMap<String, Tensor>> {
+        let mut t = self.tensors(&self.opt.m, "adam.m.")?;
+        t.extend(self.tensors(&self.opt.v, "adam.v.")?);
+        Ok(t)
+    }
+
+    /// Restores a saved state (the reference engine's names: `raw.`, `ema.`, `adam.m.`,
+    /// `adam.v.`).
+    pub fn restore(
+        &mut self,
+        ts: &HashMap<String, Tensor>,
+        step: u64,
+        ema_updates: u64,
+    ) -> Result<()> {
+        let slots = self.layout.slots().to_vec();
+        for s in &slots {
+            for (prefix, buf) in [
+                ("raw.", &mut self.params),
+                ("ema.", &mut self.ema.weights),
+                ("adam.m.", &mut self.opt.m),
+                ("adam.v.", &mut self.opt.v),
+            ] {
+                let key = format!("{prefix}{}", s.name);
+                let t = ts.get(&key).ok_or_else(|| {
+                    Error::config(format!(
+                        "resume state has no `{key}` (was the model config changed?)"
+                    ))
+                })?;
+                let v = tensor_values(t)?;
+                if v.len() != s.range.len() {
+                    return Err(Error::config(format!(
+                        "resume state: `{key}` has {} values, the model needs {}",
+                        v.len(),
+                        s.range.len()
+                    )));
+                }
+                buf[s.range.clone()].copy_from_slice(&v);
+            }
+        }
+        self.opt.step = step;
+        self.ema.updates = ema_updates;
+        self.sync_vision()
+    }
+
+    /// Sets the number of data-parallel workers (a resumed run keeps its own).
+    pub fn set_workers(&mut self, n: usize) {
+        let len = self.layout.len();
+        self.workers.resize_with(n.max(1), || Worker {
+            tape: Tape::default(),
+            grads: vec![0.0; len],
+        });
+    }
+
+    /// Multiply-adds of one training step's dense layers per sample (forward + backward).
+    pub fn macs_per_sample(&self) -> f64 {
+        3.0 * self.net.forward_macs(1)
+    }
+}
+
+/// One shard: returns (loss, samples, forward seconds); leaves its gradients in `w.grads`.
+#[allow(clippy::too_many_arguments)]
+fn shard(
+    net: &TransformerNet,
+    params: &[f32],
+    isa: Isa,
+    vision: &[(Range<usize>, Var)],
+    policy: &Policy,
+    data: &SequenceDataset,
+    idx: &[usize],
+    (seed, drop_seed): (u64, u64),
+    w: &mut Worker,
+) -> Result<(f64, usize, f64)> {
+    let dev = Device::Cpu;
+    let batch = data.batch(idx)?;
+    let (obs, act) = super::trainer::to_obs_batch(&policy.config().clone(), &batch, &dev)?;
+    let mut rng = StdRng::seed_from_u64(seed);
+    crate::nn::seed_dropout(drop_seed);
+    let tp = Instant::now();
+    let ti = policy.training_inputs(&obs, &act, &mut rng, true)?;
+    let b = idx.len();
+    let sample = tensor_values(&ti.noisy)?;
+    let t = tensor_values(&ti.timesteps)?;
+    let cond = tensor_values(&ti.cond)?;
+    let target = tensor_values(&ti.target)?;
+    let input = Input {
+        b,
+        sample: &sample,
+        t: &t,
+        cond: Some(&cond),
+    };
+    let mut mrng = MaskRng::new(drop_seed);
+    net.forward(isa, params, &input, &mut w.tape, Some(&mut mrng))?;
+    let pred = &w.tape.pred;
+    let n = pred.len() as f64;
+    let mut loss = 0f64;
+    let mut dpred = vec![0f32; pred.len()];
+    for ((d, &p), &y) in dpred.iter_mut().zip(pred).zip(&target) {
+        let e = p - y;
+        loss += (e as f64) * (e as f64);
+        *d = (2.0 * e as f64 / n) as f32;
+    }
+    let loss = loss / n;
+    let t_fwd = tp.elapsed().as_secs_f64();
+    w.grads.iter_mut().for_each(|g| *g = 0.0);
+    net.backward(
+        isa,
+        params,
+        &input,
+        &dpred,
+        &mut w.grads,
+        &mut w.tape,
+        !vision.is_empty(),
+    )?;
+    if !vision.is_empty() {
+        let dcond = Tensor::from_slice(&w.tape.dcond, ti.cond.dims(), &dev)?;
+        let surrogate = (&ti.cond * dcond)?.sum_all()?;
+        let gs = surrogate.backward()?;
+        for (r, v) in vision {
+            if let Some(g) = gs.get(v.as_tensor()) {
+                let g = tensor_values(g)?;
+                w.grads[r.clone()]
+                    .iter_mut()
+                    .zip(&g)
+                    .for_each(|(a, b)| *a += b);
+            }
+        }
+    }
+    Ok((loss, b, t_fwd))
+}

@@ -1,0 +1,221 @@
+//! The training engine (`mtdp::engine`) computes what candle autograd computes: for every
+//! transformer family and variant (causal or not, MLP or self-attention condition encoder),
+//! with every weight random (so zero-initialised gates and heads hide nothing), the forward
+//! equals the candle module's and every parameter's gradient, and the condition's, equals
+//! `loss.backward()`'s. f32 GEMM paths within 1e-4 relative per tensor (max abs difference
+//! over max(1, max |ref|)); bf16 paths within the bound of [`BF16_TOL`].
+
+use std::collections::BTreeMap;
+
+use candle_core::{DType, Device, Tensor, Var};
+use mtdp::config::PolicyConfig;
+use mtdp::engine::gemm::{Isa, Precision};
+use mtdp::engine::params::Layout;
+use mtdp::engine::transformer::{Input, Tape, TransformerNet};
+use mtdp::model::ModelConfig;
+use mtdp::policy::randn;
+
+/// bf16 keeps 8 significant bits: every GEMM input is off by up to 2^-9 relative, so one
+/// product carries ~2^-9 / sqrt(k)..2^-9 relative error and a gradient that passes through a
+/// handful of layers about 1 %. The bound: 3e-2 of max(1, max |ref|) per tensor.
+const BF16_TOL: f32 = 3e-2;
+
+fn configs() -> Vec<(String, PolicyConfig)> {
+    let mut out = vec![];
+    for model in [
+        "dp_transformer",
+        "mtdp:m_self_attention",
+        "mtdp:m_cross_attention",
+        "mtdp:dit_self_attention",
+        "mtdp:dit_cross_attention",
+        "dp_dit",
+    ] {
+        let cfg = mtdp::presets::policy_config("tiny", model).unwrap();
+        out.push((model.to_string(), cfg.clone()));
+        let mut nc = cfg.clone();
+        match &mut nc.model {
+            ModelConfig::DpTransformer(c) => {
+                c.causal_attn = false;
+                c.n_cond_layers = 2;
+            }
+            ModelConfig::Mtdp(c) => {
+                c.causal_attn = false;
+                c.n_cond_layers = 2;
+            }
+            _ => continue,
+        }
+        out.push((format!("{model} (non-causal, 2 encoder layers)"), nc));
+    }
+    out
+}
+
+struct Case {
+    vars: BTreeMap<String, Var>,
+    model: Box<dyn mtdp::model::NoiseModel>,
+    sample: Tensor,
+    t: Tensor,
+    cond: Var,
+    target: Tensor,
+}
+
+fn case(cfg: &PolicyConfig, b: usize, seed: u64) -> Case {
+    let dev = Device::Cpu;
+    let vm = candle_nn::VarMap::new();
+    let vb = mtdp::checkpoint::seeded_var_builder(&vm, seed, &dev);
+    let model = cfg.model.build(vb.pp("model")).unwrap();
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(seed + 1);
+    let vars: BTreeMap<String, Var> = vm
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    for v in vars.values() {
+        let r = (randn(&mut rng, v.dims(), &dev).unwrap() * 0.1).unwrap();
+        v.set(&r).unwrap();
+    }
+    let (h, da, to, dc) = (
+        cfg.horizon,
+        cfg.action_dim,
+        cfg.n_obs_steps,
+        cfg.obs.feature_dim(),
+    );
+    let ts: Vec<u32> = (0..b as u32).map(|i| (i * 37 + 5) % 100).collect();
+    Case {
+        vars,
+        model,
+        sample: randn(&mut rng, &[b, h, da], &dev).unwrap(),
+        t: Tensor::from_vec(ts, b, &dev).unwrap(),
+        cond: Var::from_tensor(&randn(&mut rng, &[b, to, dc], &dev).unwrap()).unwrap(),
+        target: randn(&mut rng, &[b, h, da], &dev).unwrap(),
+    }
+}
+
+fn values(t: &Tensor) -> Vec<f32> {
+    t.to_dtype(DType::F32)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap()
+}
+
+/// max |a - b| / max(1, max |b|)
+fn rel(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    let d = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max);
+    d / b.iter().map(|x| x.abs()).fold(1f32, f32::max)
+}
+
+/// Forward + backward on the engine with `isa`: (prediction, gradients by name, d(cond)).
+fn engine_grads(
+    c: &Case,
+    cfg: &PolicyConfig,
+    isa: Isa,
+) -> (Vec<f32>, BTreeMap<String, Vec<f32>>, Vec<f32>) {
+    let shapes: Vec<(String, Vec<usize>)> = c
+        .vars
+        .iter()
+        .map(|(k, v)| (k.clone(), v.dims().to_vec()))
+        .collect();
+    let layout = Layout::new(shapes.iter().map(|(k, s)| (k.as_str(), s.as_slice())));
+    let net = TransformerNet::new(&cfg.model, &layout).unwrap().unwrap();
+    let mut p = vec![0f32; layout.len()];
+    for s in layout.slots() {
+        p[s.range.clone()].copy_from_slice(&values(c.vars[&s.name].as_tensor()));
+    }
+    let (sample, t, cond, target) = (
+        values(&c.sample),
+        values(&c.t),
+        values(c.cond.as_tensor()),
+        values(&c.target),
+    );
+    let b = c.sample.dim(0).unwrap();
+    let input = Input {
+        b,
+        sample: &sample,
+        t: &t,
+        cond: Some(&cond),
+    };
+    let mut tape = Tape::default();
+    let mut g = vec![0f32; layout.len()];
+    // twice: the second pass reuses the tape's buffers and must give the same result
+    for _ in 0..2 {
+        g.iter_mut().for_each(|v| *v = 0.0);
+        net.forward(isa, &p, &input, &mut tape, None).unwrap();
+        let n = tape.pred.len() as f32;
+        let dpred: Vec<f32> = tape
+            .pred
+            .iter()
+            .zip(&target)
+            .map(|(p, y)| 2.0 * (p - y) / n)
+            .collect();
+        net.backward(isa, &p, &input, &dpred, &mut g, &mut tape, true)
+            .unwrap();
+    }
+    let grads = layout
+        .slots()
+        .iter()
+        .map(|s| (s.name.clone(), g[s.range.clone()].to_vec()))
+        .collect();
+    (tape.pred.clone(), grads, tape.dcond.clone())
+}
+
+#[test]
+fn engine_gradients_match_candle_autograd_for_every_transformer_family() {
+    let isas = Isa::available();
+    eprintln!(
+        "GEMM paths on this machine: {:?}",
+        isas.iter().map(|i| i.name()).collect::<Vec<_>>()
+    );
+    for (name, cfg) in configs() {
+        let c = case(&cfg, 3, 11);
+        let pred = c
+            .model
+            .forward_t(&c.sample, &c.t, Some(c.cond.as_tensor()), true)
+            .unwrap();
+        let loss = (&pred - &c.target).unwrap().sqr().unwrap().mean_all().unwrap();
+        let gs = loss.backward().unwrap();
+        let want_pred = values(&pred);
+        let want_dcond = values(gs.get(c.cond.as_tensor()).unwrap());
+        for &isa in &isas {
+            let tol = match isa.precision() {
+                Precision::F32 => 1e-4,
+                Precision::Bf16 => BF16_TOL,
+            };
+            let (got_pred, got, got_dcond) = engine_grads(&c, &cfg, isa);
+            let e = rel(&got_pred, &want_pred);
+            assert!(e < tol.min(1e-2), "{name} [{}]: forward off by {e}", isa.name());
+            let mut worst = (0f32, String::new());
+            for (k, v) in &c.vars {
+                let want = gs
+                    .get(v.as_tensor())
+                    .map(values)
+                    .unwrap_or_else(|| vec![0.0; v.elem_count()]);
+                let e = rel(&got[k], &want);
+                assert!(
+                    e <= tol,
+                    "{name} [{}]: gradient of {k} off by {e} (tolerance {tol})",
+                    isa.name()
+                );
+                if e > worst.0 {
+                    worst = (e, k.clone());
+                }
+            }
+            let e = rel(&got_dcond, &want_dcond);
+            assert!(e <= tol, "{name} [{}]: d(cond) off by {e}", isa.name());
+            eprintln!(
+                "{name} [{}]: forward {:.1e}, worst gradient {:.1e} ({}), d(cond) {e:.1e}",
+                isa.name(),
+                rel(&got_pred, &want_pred),
+                worst.0,
+                worst.1
+            );
+        }
+    }
+}
