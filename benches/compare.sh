@@ -18,7 +18,8 @@
 #   image        config/train/pusht_image_*.yaml, the paper's: 96x96 -> 84x84, ResNet-18 GN, batch 64  mtdp, dp_transformer; 2 threads
 #   unet         config/train/pusht_lowdim_{dp_unet,mudp}.yaml: down_dims 128/256/512, batch 256  dp_unet, mudp; 2 threads
 # `--engine fast` (the default) appends `engine: fast` and `precision: <--ours-precision, bf16>`
-# to each row's config; `--engine reference` trains with today's (candle) engine.
+# to each row's config (a family the fast engine does not train yet falls back to `engine:
+# reference`, shown in the table); `--engine reference` appends `engine: reference` (candle).
 #
 #   benches/compare.sh [--runs N] [--unet-runs N] [--warmup N] [--threads N] [--models a,b] [--samplers ddpm:100,...]
 #                      [--weights f32,f16]   (our fast path's weight storage; each value is one row of ours)
@@ -63,7 +64,7 @@ while [ $# -gt 0 ]; do
     --amx-peak-gflops) amx_peak_gflops=$2; shift 2 ;;
     --dataset) dataset=$2; shift 2 ;;
     --dataset-64) dataset_64=$2; shift 2 ;;
-    -h|--help) sed -n '2,34p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,/^set -euo/p' "$0" | sed '$d'; exit 0 ;;
     *) echo "compare.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
 done
@@ -168,23 +169,36 @@ for size in "${tsizes[@]}"; do
     else
       for th in $ths; do
         tag=${fam}_${size}_$th
-        # N threads = N data-parallel workers of one core each; the engine keys only with --engine fast
-        # (any such keys of the config itself are replaced, so that none is given twice)
-        { grep -vE '^(workers|engine|precision):' "$cfg"
-          echo "workers: $th"
-          if [ "$engine" = fast ]; then echo "engine: fast"; echo "precision: $ours_precision"; fi
-        } >"$work/cfg_$tag.yaml"
-        rc=0
-        line=$(RAYON_NUM_THREADS=1 MTDP_PROFILE=1 "$bin" train --config "$work/cfg_$tag.yaml" --dataset "$ds" \
-               --max-steps "$((train_steps + train_warmup))" --out "$work/run_$tag" --quiet 2>"$work/run_$tag.err") || rc=$?
+        eng=$engine
+        while :; do
+          # N threads = N data-parallel workers of one core each; `engine:` always (a config without
+          # it trains the families the fast engine has with it), `precision:` with the fast engine
+          # (the config's own such keys are dropped, so that none is given twice)
+          { grep -vE '^(workers|engine|precision):' "$cfg"
+            echo "workers: $th"
+            echo "engine: $eng"
+            if [ "$eng" = fast ]; then echo "precision: $ours_precision"; fi
+          } >"$work/cfg_$tag.yaml"
+          rc=0
+          rm -rf "$work/run_$tag"
+          line=$(RAYON_NUM_THREADS=1 MTDP_PROFILE=1 "$bin" train --config "$work/cfg_$tag.yaml" --dataset "$ds" \
+                 --max-steps "$((train_steps + train_warmup))" --out "$work/run_$tag" --quiet 2>"$work/run_$tag.err") || rc=$?
+          # a family the fast engine does not train yet: that row's ours is the reference engine
+          if [ "$rc" != 0 ] && [ "$eng" = fast ] && grep -q "does not train the .* family" "$work/run_$tag.err"; then
+            echo "compare.sh: engine fast does not train $fam yet: its rows run engine reference" >&2
+            eng=reference
+            continue
+          fi
+          break
+        done
         # Per-step time: each `step N: ...` line of MTDP_PROFILE, its `total X ms` if it has one, else
         # the sum of its `X ms` fields (today: forward, backward, optimizer+ema); the first
         # --train-warmup steps are dropped. GFLOP/s hook: a step line's `G GFLOP/s` (the fast
         # engine's achieved rate) goes, as the median over the timed steps, into the row's `gflops`.
-        python3 - "$work/run_$tag.err" "$fam" "$size" "$th" "$work/cfg_$tag.yaml" "$line" "$rc" "$engine" \
-                  "$ours_precision" "$train_warmup" "$amx_peak_gflops" <<'PY' | tee -a "$work/ours_train.jsonl"
-import json, re, statistics, sys
-err_path, fam, size, th, cfg, line, rc, engine, precision, warmup, peak = sys.argv[1:]
+        python3 - "$work/run_$tag.err" "$fam" "$size" "$th" "$work/cfg_$tag.yaml" "$line" "$rc" "$eng" \
+                  "$ours_precision" "$train_warmup" "$amx_peak_gflops" "$work/run_$tag" <<'PY' | tee -a "$work/ours_train.jsonl"
+import json, re, statistics, struct, sys
+err_path, fam, size, th, cfg, line, rc, engine, precision, warmup, peak, run = sys.argv[1:]
 batch = int(re.search(r"^batch_size:\s*(\d+)", open(cfg).read(), re.M).group(1))
 err = open(err_path).read()
 steps: list[float] = []
@@ -202,6 +216,13 @@ row = {"model": fam, "size": size, "threads": int(th), "engine": engine,
        "precision": precision if engine == "fast" else "f32", "batch": batch, "step_s_median": med,
        "samples_per_s": batch / med if med else None,
        "end_to_end_samples_per_s": float(e2e.group(1)) if e2e else None, "timed_steps": len(steps)}
+# what the run resolved (precision auto -> bf16 / f32, the GEMM ISA): the state file's metadata
+try:
+    with open(f"{run}/latest.state.safetensors", "rb") as f:
+        meta = json.loads(f.read(struct.unpack("<Q", f.read(8))[0])).get("__metadata__", {})
+    row.update({k: meta[k] for k in ("engine", "precision", "isa") if k in meta})
+except (OSError, ValueError, struct.error):
+    pass
 if gflops:
     row["gflops"] = statistics.median(gflops)
 if peak:
@@ -236,20 +257,24 @@ ours = {(r["model"], r["size"], r["threads"]): r for r in ours_rows}
 torch = {(r["model"], r["size"], r["threads"], r["precision"]): r for r in torch_rows}
 def num(v, w, p=1):
     return f"{v:{w}.{p}f}" if v is not None else f"{'-':>{w}}"
-print(f"\n{'model':15} {'size':11} {'thr':>3} {'batch':>5} {'ours sps':>9} {'ours e2e':>9} {'torch f32':>9}"
+print(f"\n{'model':15} {'size':11} {'thr':>3} {'batch':>5} {'ours':22} {'ours sps':>9} {'ours e2e':>9} {'torch f32':>9}"
       f" {'torch bf16':>10} {'x f32':>6} {'x bf16':>6} {'GFLOP/s':>8} {'AMX %':>6}")
 for k in keys:
     o, f, b = ours.get(k), torch.get(k + ("f32",)), torch.get(k + ("bf16",))
     batch = (o or f or b)["batch"]
     os_ = o["samples_per_s"] if o else None
     fs, bs = (f["samples_per_s"] if f else None), (b["samples_per_s"] if b else None)
-    g, peak = (o.get("gflops"), o.get("amx_peak_gflops")) if o else (None, None)
+    # the AMX hook: `gflops` (achieved) over `peak_gflops` (the engine's own, if it reports one)
+    # or `amx_peak_gflops` (threads x compare.sh's per-core figure)
+    g, peak = (o.get("gflops"), o.get("peak_gflops") or o.get("amx_peak_gflops")) if o else (None, None)
     amx = f"{100 * g / peak:5.1f}%" if g is not None and peak else f"{'-':>6}"
-    print(f"{k[0]:15} {k[1]:11} {k[2]:3} {batch:5} {num(os_, 9)} {num(o.get('end_to_end_samples_per_s') if o else None, 9)}"
+    eng = f"{o['engine'][:3]} {o['precision']}" + (f" {o['isa']}" if o.get("isa") not in (None, "candle") else "") if o else "-"
+    print(f"{k[0]:15} {k[1]:11} {k[2]:3} {batch:5} {eng:22} {num(os_, 9)} {num(o.get('end_to_end_samples_per_s') if o else None, 9)}"
           f" {num(fs, 9)} {num(bs, 10)} {num(os_ / fs if os_ and fs else None, 6, 2)}"
           f" {num(os_ / bs if os_ and bs else None, 6, 2)} {num(g, 8, 0)} {amx}")
-print("sps = batch / median step time (forward + backward + AdamW + EMA, data loading excluded); ours e2e = mtdp\n"
+print("ours = the engine (fas[t] / ref[erence]), precision and GEMM ISA our run resolved (its state metadata)\n"
+      "sps = batch / median step time (forward + backward + AdamW + EMA, data loading excluded); ours e2e = mtdp\n"
       "train's own mean incl. data loading; x f32 / x bf16 = ours / torch f32 and ours / torch bf16 autocast (> 1: ours\n"
       "is faster); GFLOP/s = ours' achieved rate (the `gflops` of its row, from MTDP_PROFILE; '-' where it prints none);\n"
-      "AMX % = that rate / (threads x one core's AMX bf16 peak)")
+      "AMX % = that rate / the row's peak (`peak_gflops`, else threads x one core's AMX bf16 peak)")
 PY

@@ -233,7 +233,8 @@ def optimizer(model: str, net: nn.Module, encoder: nn.Module | None) -> torch.op
         return torch.optim.AdamW(net.parameters(), lr=1e-4, betas=(0.95, 0.999), eps=1e-8, weight_decay=1e-6)
     enc: list[dict[str, Any]] = [] if encoder is None else [{"params": list(encoder.parameters()), "weight_decay": 1e-6}]
     if model == "dp_transformer":
-        groups = net.configure_optimizers(learning_rate=1e-4, weight_decay=1e-3, betas=(0.9, 0.95)).param_groups
+        dp_net: Any = net  # TransformerForDiffusion: its own weight-decay groups
+        groups = dp_net.configure_optimizers(learning_rate=1e-4, weight_decay=1e-3, betas=(0.9, 0.95)).param_groups
         return torch.optim.AdamW(list(groups) + enc, lr=1e-4, betas=(0.9, 0.95))
     return torch.optim.AdamW(
         [{"params": list(net.parameters()), "weight_decay": 1e-3}, *enc], lr=1e-4, betas=(0.9, 0.95)
@@ -274,7 +275,7 @@ def bench(model: str, size_name: str, threads: int, precision: str, steps: int, 
         both.train()
         opt = optimizer(model, net, encoder)
         ema = EMAModel(copy.deepcopy(both), power=0.75)
-        sched = DDPMScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", clip_sample=True)
+        sched: Any = DDPMScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", clip_sample=True)
         action = torch.randn(s.batch, s.horizon, ACT)
         obs = torch.randn(s.batch, TO, s.cond)
         agent_pos = torch.randn(s.batch, TO, AGENT_POS)

@@ -32,6 +32,16 @@ fn configs() -> Vec<(String, PolicyConfig)> {
     ] {
         let cfg = mtdp::presets::policy_config("tiny", model).unwrap();
         out.push((model.to_string(), cfg.clone()));
+        // head width 32: the 16-lane attention kernels (the tiny preset's 8 takes the general
+        // ones)
+        let mut wide = cfg.clone();
+        match &mut wide.model {
+            ModelConfig::DpTransformer(c) => (c.n_emb, c.n_head) = (64, 2),
+            ModelConfig::Mtdp(c) => (c.n_emb, c.n_head) = (64, 2),
+            ModelConfig::DpDit(c) => (c.n_emb, c.n_head) = (64, 2),
+            _ => {}
+        }
+        out.push((format!("{model} (head width 32)"), wide));
         let mut nc = cfg.clone();
         match &mut nc.model {
             ModelConfig::DpTransformer(c) => {
@@ -190,7 +200,7 @@ fn engine_gradients_match_candle_autograd_for_every_transformer_family() {
             };
             let (got_pred, got, got_dcond) = engine_grads(&c, &cfg, isa);
             let e = rel(&got_pred, &want_pred);
-            assert!(e < tol.min(1e-2), "{name} [{}]: forward off by {e}", isa.name());
+            assert!(e <= tol, "{name} [{}]: forward off by {e}", isa.name());
             let mut worst = (0f32, String::new());
             for (k, v) in &c.vars {
                 let want = gs

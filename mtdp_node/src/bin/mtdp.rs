@@ -89,6 +89,29 @@ enum Cmd {
         #[arg(long)]
         quiet: bool,
     },
+    /// Time training steps of the fast engine on random batches of a training config's shapes
+    /// (forward + backward + AdamW + EMA; see benches/compare.sh --train for PyTorch's side).
+    BenchTrain {
+        #[arg(long)]
+        config: PathBuf,
+        /// Timed steps (after warm-up).
+        #[arg(long, default_value_t = 20)]
+        steps: usize,
+        #[arg(long, default_value_t = 3)]
+        warmup: usize,
+        /// Overrides the config's batch size.
+        #[arg(long)]
+        batch: Option<usize>,
+        /// Overrides the config's data-parallel workers.
+        #[arg(long)]
+        workers: Option<usize>,
+        /// Overrides the config's precision (auto, f32, bf16).
+        #[arg(long)]
+        precision: Option<String>,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 #[derive(clap::Args)]
@@ -203,6 +226,48 @@ fn run(cli: Cli) -> Result<()> {
             seed,
         } => predict(&checkpoint, &input, &output, &sampler, seed),
         Cmd::Bench(args) => bench(&args),
+        Cmd::BenchTrain {
+            config,
+            steps,
+            warmup,
+            batch,
+            workers,
+            precision,
+            json,
+        } => {
+            let mut cfg = mtdp::train::TrainConfig::load(&config)?;
+            if let Some(b) = batch {
+                cfg.batch_size = b;
+            }
+            if let Some(w) = workers {
+                cfg.workers = w;
+            }
+            if let Some(p) = precision {
+                cfg.precision = serde_yaml::from_str(&p)
+                    .with_context(|| format!("--precision {p}: use auto, f32 or bf16"))?;
+            }
+            let r = mtdp::train::bench::bench_train(&cfg, steps, warmup)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!(
+                    "{} ({}), batch {}, {} worker(s), {} [{}]: {:.1} ms/step, {:.1} samples/s, {:.1} GFLOP/s{}",
+                    r.name,
+                    r.model,
+                    r.batch,
+                    r.workers,
+                    r.precision,
+                    r.isa,
+                    r.step_ms_median,
+                    r.samples_per_s,
+                    r.gflops,
+                    r.peak_fraction
+                        .map(|f| format!(" ({:.1} % of the AMX peak)", f * 100.0))
+                        .unwrap_or_default()
+                );
+            }
+            Ok(())
+        }
         Cmd::Train {
             config,
             dataset,

@@ -6,6 +6,7 @@
 //! gradients).
 
 pub mod gemm;
+pub mod math;
 pub mod ops;
 pub mod params;
 pub mod transformer;

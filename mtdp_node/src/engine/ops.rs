@@ -10,6 +10,7 @@
 use std::ops::Range;
 
 use super::gemm::{gemm, Isa, Trans};
+use super::math::vectorized;
 use super::params::Layout;
 use crate::Result;
 
@@ -349,83 +350,7 @@ pub fn gate_backward(
     }
 }
 
-/// erf to within 1.2e-7 (Numerical Recipes' erfc Chebyshev fit), in f64 for the backward's
-/// sake; GELU is a small part of a step.
-fn erf(x: f32) -> f32 {
-    let z = (x as f64).abs();
-    let t = 1.0 / (1.0 + 0.5 * z);
-    let r = t
-        * (-z * z - 1.265_512_23
-            + t * (1.000_023_68
-                + t * (0.374_091_96
-                    + t * (0.096_784_18
-                        + t * (-0.186_288_06
-                            + t * (0.278_868_07
-                                + t * (-1.135_203_98
-                                    + t * (1.488_515_87 + t * (-0.822_152_23 + t * 0.170_872_77)))))))))
-            .exp();
-    let v = 1.0 - r;
-    (if x >= 0.0 { v } else { -v }) as f32
-}
-
-/// Exact (erf) GELU: `y = gelu(x)`.
-pub fn gelu(x: &[f32], y: &mut [f32]) {
-    for (o, &v) in y.iter_mut().zip(x) {
-        *o = 0.5 * v * (1.0 + erf(v * std::f32::consts::FRAC_1_SQRT_2));
-    }
-}
-
-/// `dx = dy * gelu'(x)` (in place on `d`).
-pub fn gelu_backward(x: &[f32], d: &mut [f32]) {
-    const INV_SQRT_2PI: f32 = 0.398_942_3;
-    for (g, &v) in d.iter_mut().zip(x) {
-        let cdf = 0.5 * (1.0 + erf(v * std::f32::consts::FRAC_1_SQRT_2));
-        let pdf = INV_SQRT_2PI * (-0.5 * v * v).exp();
-        *g *= cdf + v * pdf;
-    }
-}
-
-fn softplus(x: f32) -> f32 {
-    if x > 20.0 {
-        x
-    } else {
-        x.exp().ln_1p()
-    }
-}
-
-fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
-}
-
-/// Mish, `x * tanh(softplus(x))`.
-pub fn mish(x: &[f32], y: &mut [f32]) {
-    for (o, &v) in y.iter_mut().zip(x) {
-        *o = v * softplus(v).tanh();
-    }
-}
-
-/// `d *= mish'(x)`.
-pub fn mish_backward(x: &[f32], d: &mut [f32]) {
-    for (g, &v) in d.iter_mut().zip(x) {
-        let t = softplus(v).tanh();
-        *g *= t + v * (1.0 - t * t) * sigmoid(v);
-    }
-}
-
-/// SiLU, `x * sigmoid(x)`.
-pub fn silu(x: &[f32], y: &mut [f32]) {
-    for (o, &v) in y.iter_mut().zip(x) {
-        *o = v * sigmoid(v);
-    }
-}
-
-/// `d *= silu'(x)`.
-pub fn silu_backward(x: &[f32], d: &mut [f32]) {
-    for (g, &v) in d.iter_mut().zip(x) {
-        let s = sigmoid(v);
-        *g *= s * (1.0 + v * (1.0 - s));
-    }
-}
+pub use super::math::{gelu, gelu_backward, mish, mish_backward, silu, silu_backward};
 
 /// An additive attention mask (0 or -inf), `l x s`, row-major.
 pub type Mask = Vec<f32>;
@@ -446,7 +371,9 @@ pub struct AttnShape {
 /// Softmax attention: `q` rows (b*l) with row stride `qs`, `k` / `v` rows (b*s) with strides
 /// `ks` / `vs` (so q, k, v may be column ranges of one projection); heads are contiguous
 /// column blocks of width e / heads. Writes `y` (b*l, e) and the probabilities `p`
-/// (b, heads, l, s), after dropout when `drop` is given (its keep-scaled mask, same shape).
+/// (b, heads, l, s), before dropout; `drop` is the keep-scaled dropout mask of `p` (same
+/// shape). Every inner loop is element-wise over a contiguous row (the keys are transposed
+/// per head into `scratch`), so it vectorizes.
 #[allow(clippy::too_many_arguments)]
 pub fn attention(
     sh: AttnShape,
@@ -460,57 +387,190 @@ pub fn attention(
     p: &mut Vec<f32>,
     drop: Option<&[f32]>,
     y: &mut [f32],
+    scratch: &mut Vec<f32>,
 ) {
     let AttnShape { b, l, s, heads, e } = sh;
-    let d = e / heads;
-    let scale = 1.0 / (d as f32).sqrt();
     p.resize(b * heads * l * s, 0.0);
-    for bi in 0..b {
-        for h in 0..heads {
-            for i in 0..l {
-                let qr = &q[(bi * l + i) * qs + h * d..][..d];
-                let pr = &mut p[((bi * heads + h) * l + i) * s..][..s];
-                let mut mx = f32::NEG_INFINITY;
-                for j in 0..s {
-                    let kr = &k[(bi * s + j) * ks + h * d..][..d];
-                    let mut acc = 0f32;
-                    for (a, c) in qr.iter().zip(kr) {
-                        acc += a * c;
+    if (e / heads).is_multiple_of(16) {
+        attention_lanes(sh, q, qs, k, ks, v, vs, mask, p, drop, y);
+        return;
+    }
+    scratch.resize((e / heads) * s, 0.0);
+    attention_body(sh, q, qs, k, ks, v, vs, mask, p, drop, y, scratch);
+    let _ = (b, l);
+}
+
+/// 16 lanes of `x` from `at` (the caller guarantees they exist).
+#[inline(always)]
+fn lanes(x: &[f32], at: usize) -> &[f32; 16] {
+    x[at..at + 16]
+        .first_chunk::<16>()
+        .expect("a 16-wide slice has 16 lanes")
+}
+
+#[inline(always)]
+fn lanes_mut(x: &mut [f32], at: usize) -> &mut [f32; 16] {
+    x[at..at + 16]
+        .first_chunk_mut::<16>()
+        .expect("a 16-wide slice has 16 lanes")
+}
+
+/// The sum of 16 lanes as a tree (so it vectorizes as shuffles).
+#[inline(always)]
+fn hsum(a: [f32; 16]) -> f32 {
+    let b: [f32; 8] = std::array::from_fn(|t| a[t] + a[t + 8]);
+    let c: [f32; 4] = std::array::from_fn(|t| b[t] + b[t + 4]);
+    (c[0] + c[2]) + (c[1] + c[3])
+}
+
+/// `q . k` over `d` (a multiple of 16) values from `qa` / `ka`.
+#[inline(always)]
+fn dot16(q: &[f32], qa: usize, k: &[f32], ka: usize, d: usize) -> f32 {
+    let mut acc = [0f32; 16];
+    for c in (0..d).step_by(16) {
+        let (x, y) = (lanes(q, qa + c), lanes(k, ka + c));
+        for t in 0..16 {
+            acc[t] += x[t] * y[t];
+        }
+    }
+    hsum(acc)
+}
+
+vectorized!(
+    /// [`attention`] for head widths that are multiples of 16: dot products and weighted
+    /// sums over 16-lane register accumulators.
+    #[allow(clippy::too_many_arguments)]
+    attention_lanes(
+        sh: AttnShape,
+        q: &[f32],
+        qs: usize,
+        k: &[f32],
+        ks: usize,
+        v: &[f32],
+        vs: usize,
+        mask: Option<&[f32]>,
+        p: &mut [f32],
+        drop: Option<&[f32]>,
+        y: &mut [f32]
+    ) {
+        let AttnShape { b, l, s, heads, e } = sh;
+        let d = e / heads;
+        let scale = 1.0 / (d as f32).sqrt();
+        for bi in 0..b {
+            for h in 0..heads {
+                for i in 0..l {
+                    let qa = (bi * l + i) * qs + h * d;
+                    let pr = &mut p[((bi * heads + h) * l + i) * s..][..s];
+                    let mut mx = f32::NEG_INFINITY;
+                    for (j, o) in pr.iter_mut().enumerate() {
+                        let mut sc = dot16(q, qa, k, (bi * s + j) * ks + h * d, d) * scale;
+                        if let Some(m) = mask {
+                            sc += m[i * s + j];
+                        }
+                        *o = sc;
+                        mx = mx.max(sc);
                     }
-                    let mut sc = acc * scale;
-                    if let Some(m) = mask {
-                        sc += m[i * s + j];
+                    let mut sum = 0f32;
+                    for x in pr.iter_mut() {
+                        *x = super::math::exp(*x - mx);
+                        sum += *x;
                     }
-                    pr[j] = sc;
-                    mx = mx.max(sc);
-                }
-                let mut sum = 0f32;
-                for v in pr.iter_mut() {
-                    *v = (*v - mx).exp();
-                    sum += *v;
-                }
-                let inv = 1.0 / sum;
-                pr.iter_mut().for_each(|v| *v *= inv);
-                let yr = &mut y[(bi * l + i) * e + h * d..][..d];
-                yr.iter_mut().for_each(|v| *v = 0.0);
-                let dr = drop.map(|m| &m[((bi * heads + h) * l + i) * s..][..s]);
-                for j in 0..s {
-                    let pj = match dr {
-                        Some(m) => pr[j] * m[j],
-                        None => pr[j],
-                    };
-                    if pj == 0.0 {
-                        continue;
-                    }
-                    let vr = &v[(bi * s + j) * vs + h * d..][..d];
-                    for (o, c) in yr.iter_mut().zip(vr) {
-                        *o += pj * c;
+                    let inv = 1.0 / sum;
+                    pr.iter_mut().for_each(|x| *x *= inv);
+                    let dr = drop.map(|m| &m[((bi * heads + h) * l + i) * s..][..s]);
+                    let ya = (bi * l + i) * e + h * d;
+                    for c0 in (0..d).step_by(16) {
+                        let mut acc = [0f32; 16];
+                        for (j, &pj) in pr.iter().enumerate() {
+                            let pj = pj * dr.map_or(1.0, |m| m[j]);
+                            let x = lanes(v, (bi * s + j) * vs + h * d + c0);
+                            for t in 0..16 {
+                                acc[t] += pj * x[t];
+                            }
+                        }
+                        *lanes_mut(y, ya + c0) = acc;
                     }
                 }
             }
         }
     }
-}
+);
+
+vectorized!(
+    #[allow(clippy::too_many_arguments)]
+    attention_body(
+        sh: AttnShape,
+        q: &[f32],
+        qs: usize,
+        k: &[f32],
+        ks: usize,
+        v: &[f32],
+        vs: usize,
+        mask: Option<&[f32]>,
+        p: &mut [f32],
+        drop: Option<&[f32]>,
+        y: &mut [f32],
+        kt: &mut [f32]
+    ) {
+        let AttnShape { b, l, s, heads, e } = sh;
+        let d = e / heads;
+        let scale = 1.0 / (d as f32).sqrt();
+        for bi in 0..b {
+            for h in 0..heads {
+                for j in 0..s {
+                    let kr = &k[(bi * s + j) * ks + h * d..][..d];
+                    for (c, &x) in kr.iter().enumerate() {
+                        kt[c * s + j] = x * scale;
+                    }
+                }
+                for i in 0..l {
+                    let qr = &q[(bi * l + i) * qs + h * d..][..d];
+                    let pr = &mut p[((bi * heads + h) * l + i) * s..][..s];
+                    match mask {
+                        Some(m) => pr.copy_from_slice(&m[i * s..(i + 1) * s]),
+                        None => pr.iter_mut().for_each(|x| *x = 0.0),
+                    }
+                    // scores 16 keys at a time in registers
+                    for j0 in (0..s).step_by(16) {
+                        let w = 16.min(s - j0);
+                        let mut acc = [0f32; 16];
+                        acc[..w].copy_from_slice(&pr[j0..j0 + w]);
+                        for (c, &qc) in qr.iter().enumerate() {
+                            let kr = &kt[c * s + j0..][..w];
+                            for (o, &kv) in acc.iter_mut().zip(kr) {
+                                *o += qc * kv;
+                            }
+                        }
+                        pr[j0..j0 + w].copy_from_slice(&acc[..w]);
+                    }
+                    let mx = pr.iter().fold(f32::NEG_INFINITY, |a, &x| a.max(x));
+                    let mut sum = 0f32;
+                    for x in pr.iter_mut() {
+                        *x = super::math::exp(*x - mx);
+                        sum += *x;
+                    }
+                    let inv = 1.0 / sum;
+                    pr.iter_mut().for_each(|x| *x *= inv);
+                    let yr = &mut y[(bi * l + i) * e + h * d..][..d];
+                    let dr = drop.map(|m| &m[((bi * heads + h) * l + i) * s..][..s]);
+                    // 16 outputs at a time in registers
+                    for c0 in (0..d).step_by(16) {
+                        let w = 16.min(d - c0);
+                        let mut acc = [0f32; 16];
+                        for j in 0..s {
+                            let pj = pr[j] * dr.map_or(1.0, |m| m[j]);
+                            let vr = &v[(bi * s + j) * vs + h * d + c0..][..w];
+                            for (o, &x) in acc.iter_mut().zip(vr) {
+                                *o += pj * x;
+                            }
+                        }
+                        yr[c0..c0 + w].copy_from_slice(&acc[..w]);
+                    }
+                }
+            }
+        }
+    }
+);
 
 /// Backward of [`attention`]: from `dy` (b*l, e) writes `dq` (b*l, e) and adds d(k) / d(v)
 /// into `dkv` (b*s, 2e: k in the first e columns, v in the last); `p` are the probabilities
@@ -531,56 +591,185 @@ pub fn attention_backward(
     dkv: &mut [f32],
     scratch: &mut Vec<f32>,
 ) {
-    let AttnShape { b, l, s, heads, e } = sh;
-    let d = e / heads;
-    let scale = 1.0 / (d as f32).sqrt();
-    scratch.resize(s, 0.0);
-    for bi in 0..b {
-        for h in 0..heads {
-            for i in 0..l {
-                let pr = &p[((bi * heads + h) * l + i) * s..][..s];
-                let dr = drop.map(|m| &m[((bi * heads + h) * l + i) * s..][..s]);
-                let dyr = &dy[(bi * l + i) * e + h * d..][..d];
-                // dP_dropped[j] = dy . v_j ; dv_j += p_dropped[j] * dy
-                let dp = &mut scratch[..];
-                for j in 0..s {
-                    let vr = &v[(bi * s + j) * vs + h * d..][..d];
-                    let mut acc = 0f32;
-                    for (a, c) in dyr.iter().zip(vr) {
-                        acc += a * c;
+    let d = sh.e / sh.heads;
+    if d.is_multiple_of(16) {
+        scratch.resize(2 * sh.l * sh.s, 0.0);
+        attention_backward_lanes(sh, q, qs, k, ks, v, vs, p, drop, dy, dq, dkv, scratch);
+        return;
+    }
+    scratch.resize(d * sh.s + 2 * sh.s, 0.0);
+    attention_backward_body(sh, q, qs, k, ks, v, vs, p, drop, dy, dq, dkv, scratch);
+}
+
+vectorized!(
+    /// [`attention_backward`] for head widths that are multiples of 16; per sample and head
+    /// it keeps d(scores) and the dropped probabilities (l x s each) in `scratch` so that
+    /// d(k) and d(v) are each accumulated in registers and stored once.
+    #[allow(clippy::too_many_arguments)]
+    attention_backward_lanes(
+        sh: AttnShape,
+        q: &[f32],
+        qs: usize,
+        k: &[f32],
+        ks: usize,
+        v: &[f32],
+        vs: usize,
+        p: &[f32],
+        drop: Option<&[f32]>,
+        dy: &[f32],
+        dq: &mut [f32],
+        dkv: &mut [f32],
+        scratch: &mut [f32]
+    ) {
+        let AttnShape { b, l, s, heads, e } = sh;
+        let d = e / heads;
+        let scale = 1.0 / (d as f32).sqrt();
+        let (dsm, pdm) = scratch.split_at_mut(l * s);
+        for bi in 0..b {
+            for h in 0..heads {
+                for i in 0..l {
+                    let base = ((bi * heads + h) * l + i) * s;
+                    let pr = &p[base..base + s];
+                    let dr = drop.map(|m| &m[base..base + s]);
+                    let dya = (bi * l + i) * e + h * d;
+                    let dsr = &mut dsm[i * s..(i + 1) * s];
+                    let pdr = &mut pdm[i * s..(i + 1) * s];
+                    let mut dot = 0f32;
+                    for j in 0..s {
+                        let keep = dr.map_or(1.0, |m| m[j]);
+                        let g = dot16(dy, dya, v, (bi * s + j) * vs + h * d, d) * keep;
+                        dsr[j] = g;
+                        pdr[j] = pr[j] * keep;
+                        dot += g * pr[j];
                     }
-                    let keep = dr.map_or(1.0, |m| m[j]);
-                    dp[j] = acc * keep;
-                    let pj = pr[j] * keep;
-                    if pj != 0.0 {
-                        let dvr = &mut dkv[(bi * s + j) * 2 * e + e + h * d..][..d];
-                        for (o, g) in dvr.iter_mut().zip(dyr) {
-                            *o += pj * g;
+                    for (o, &pj) in dsr.iter_mut().zip(pr) {
+                        *o = pj * (*o - dot) * scale;
+                    }
+                    let dqa = (bi * l + i) * e + h * d;
+                    for c0 in (0..d).step_by(16) {
+                        let mut acc = [0f32; 16];
+                        for (j, &g) in dsr.iter().enumerate() {
+                            let x = lanes(k, (bi * s + j) * ks + h * d + c0);
+                            for t in 0..16 {
+                                acc[t] += g * x[t];
+                            }
                         }
+                        *lanes_mut(dq, dqa + c0) = acc;
                     }
                 }
-                let dot: f32 = dp.iter().zip(pr).map(|(a, c)| a * c).sum();
-                let qr = &q[(bi * l + i) * qs + h * d..][..d];
-                let dqr = &mut dq[(bi * l + i) * e + h * d..][..d];
-                dqr.iter_mut().for_each(|v| *v = 0.0);
                 for j in 0..s {
-                    let ds = pr[j] * (dp[j] - dot) * scale;
-                    if ds == 0.0 {
-                        continue;
-                    }
-                    let kr = &k[(bi * s + j) * ks + h * d..][..d];
-                    for (o, c) in dqr.iter_mut().zip(kr) {
-                        *o += ds * c;
-                    }
-                    let dkr = &mut dkv[(bi * s + j) * 2 * e + h * d..][..d];
-                    for (o, c) in dkr.iter_mut().zip(qr) {
-                        *o += ds * c;
+                    let ka = (bi * s + j) * 2 * e + h * d;
+                    for c0 in (0..d).step_by(16) {
+                        let (mut ak, mut av) = ([0f32; 16], [0f32; 16]);
+                        for i in 0..l {
+                            let (g, pd) = (dsm[i * s + j], pdm[i * s + j]);
+                            let xq = lanes(q, (bi * l + i) * qs + h * d + c0);
+                            let xg = lanes(dy, (bi * l + i) * e + h * d + c0);
+                            for t in 0..16 {
+                                ak[t] += g * xq[t];
+                                av[t] += pd * xg[t];
+                            }
+                        }
+                        let ok = lanes_mut(dkv, ka + c0);
+                        for t in 0..16 {
+                            ok[t] += ak[t];
+                        }
+                        let ov = lanes_mut(dkv, ka + e + c0);
+                        for t in 0..16 {
+                            ov[t] += av[t];
+                        }
                     }
                 }
             }
         }
     }
-}
+);
+
+vectorized!(
+    #[allow(clippy::too_many_arguments)]
+    attention_backward_body(
+        sh: AttnShape,
+        q: &[f32],
+        qs: usize,
+        k: &[f32],
+        ks: usize,
+        v: &[f32],
+        vs: usize,
+        p: &[f32],
+        drop: Option<&[f32]>,
+        dy: &[f32],
+        dq: &mut [f32],
+        dkv: &mut [f32],
+        scratch: &mut [f32]
+    ) {
+        let AttnShape { b, l, s, heads, e } = sh;
+        let d = e / heads;
+        let scale = 1.0 / (d as f32).sqrt();
+        let (vt, rest) = scratch.split_at_mut(d * s);
+        let (dp, ds) = rest.split_at_mut(s);
+        for bi in 0..b {
+            for h in 0..heads {
+                for j in 0..s {
+                    let vr = &v[(bi * s + j) * vs + h * d..][..d];
+                    for (c, &x) in vr.iter().enumerate() {
+                        vt[c * s + j] = x;
+                    }
+                }
+                for i in 0..l {
+                    let pr = &p[((bi * heads + h) * l + i) * s..][..s];
+                    let dyr = &dy[(bi * l + i) * e + h * d..][..d];
+                    // dP (after dropout) = dy . v_j, then through the dropout mask
+                    for j0 in (0..s).step_by(16) {
+                        let w = 16.min(s - j0);
+                        let mut acc = [0f32; 16];
+                        for (c, &g) in dyr.iter().enumerate() {
+                            let vr = &vt[c * s + j0..][..w];
+                            for (o, &x) in acc.iter_mut().zip(vr) {
+                                *o += g * x;
+                            }
+                        }
+                        dp[j0..j0 + w].copy_from_slice(&acc[..w]);
+                    }
+                    let dr = drop.map(|m| &m[((bi * heads + h) * l + i) * s..][..s]);
+                    if let Some(m) = dr {
+                        dp.iter_mut().zip(m).for_each(|(x, &k)| *x *= k);
+                    }
+                    // dV_j += p_dropped[j] dy
+                    for j in 0..s {
+                        let pj = pr[j] * dr.map_or(1.0, |m| m[j]);
+                        let dvr = &mut dkv[(bi * s + j) * 2 * e + e + h * d..][..d];
+                        for (o, &g) in dvr.iter_mut().zip(dyr) {
+                            *o += pj * g;
+                        }
+                    }
+                    let dot: f32 = dp.iter().zip(pr).map(|(a, c)| a * c).sum();
+                    for ((o, &pj), &g) in ds.iter_mut().zip(pr).zip(dp.iter()) {
+                        *o = pj * (g - dot) * scale;
+                    }
+                    let qr = &q[(bi * l + i) * qs + h * d..][..d];
+                    let dqr = &mut dq[(bi * l + i) * e + h * d..][..d];
+                    for c0 in (0..d).step_by(16) {
+                        let w = 16.min(d - c0);
+                        let mut acc = [0f32; 16];
+                        for (j, &g) in ds.iter().enumerate() {
+                            let kr = &k[(bi * s + j) * ks + h * d + c0..][..w];
+                            for (o, &x) in acc.iter_mut().zip(kr) {
+                                *o += g * x;
+                            }
+                        }
+                        dqr[c0..c0 + w].copy_from_slice(&acc[..w]);
+                    }
+                    for (j, &g) in ds.iter().enumerate() {
+                        let dkr = &mut dkv[(bi * s + j) * 2 * e + h * d..][..d];
+                        for (o, &x) in dkr.iter_mut().zip(qr) {
+                            *o += g * x;
+                        }
+                    }
+                }
+            }
+        }
+    }
+);
 
 /// A small, fast, seedable generator for dropout masks (splitmix64).
 #[derive(Clone, Debug)]

@@ -653,6 +653,7 @@ impl TransformerNet {
                 &memory,
                 &silu_c,
                 rng.as_deref_mut(),
+                &mut tape.scratch,
             );
         }
         tape.blocks = blocks;
@@ -735,6 +736,7 @@ impl TransformerNet {
                         &[],
                         &[],
                         rng.as_deref_mut(),
+                        &mut tape.scratch,
                     );
                 }
                 tape.enc_blocks = bts;
@@ -757,6 +759,7 @@ impl TransformerNet {
         memory: &[f32],
         silu_c: &[f32],
         mut rng: Option<&mut MaskRng>,
+        scratch: &mut Vec<f32>,
     ) {
         let d = self.dims;
         let n = d.n;
@@ -812,6 +815,7 @@ impl TransformerNet {
                         &mut st.p,
                         drop,
                         &mut st.y,
+                        scratch,
                     );
                     out_proj.forward(isa, p, &st.y, rows, &mut st.h);
                 }
@@ -857,6 +861,7 @@ impl TransformerNet {
                         &mut st.p,
                         drop,
                         &mut st.y,
+                        scratch,
                     );
                     out_proj.forward(isa, p, &st.y, rows, &mut st.h);
                 }

@@ -32,7 +32,7 @@ struct Worker {
 }
 
 /// What a step of the fast engine reports.
-pub(crate) struct FastStep {
+pub struct FastStep {
     pub loss: f64,
     pub samples: usize,
     pub t_fwd: f64,
@@ -41,7 +41,7 @@ pub(crate) struct FastStep {
 
 /// The fast engine's training state: parameters, gradients, optimizer moments and EMA in
 /// flat buffers of one [`Layout`].
-pub(crate) struct FastBackend {
+pub struct FastBackend {
     net: TransformerNet,
     layout: Layout,
     pub isa: Isa,
@@ -55,7 +55,7 @@ pub(crate) struct FastBackend {
 }
 
 /// Whether the fast engine trains `policy`'s network family.
-pub(crate) fn supports(cfg: &crate::config::PolicyConfig) -> bool {
+pub fn supports(cfg: &crate::config::PolicyConfig) -> bool {
     !matches!(
         cfg.model,
         crate::model::ModelConfig::DpUnet(_) | crate::model::ModelConfig::Mudp(_)
@@ -63,7 +63,7 @@ pub(crate) fn supports(cfg: &crate::config::PolicyConfig) -> bool {
 }
 
 /// The GEMM path of `precision` on this machine, or why there is none.
-pub(crate) fn isa_for(precision: Precision) -> Result<Isa> {
+pub fn isa_for(precision: Precision) -> Result<Isa> {
     Isa::best(precision).ok_or_else(|| {
         Error::config(format!(
             "precision: {} needs AMX or AVX-512 BF16, which this CPU does not have \
@@ -137,16 +137,32 @@ impl FastBackend {
         shards: &[&[usize]],
         seeds: &[(u64, u64)],
     ) -> Result<FastStep> {
+        self.compute_with(|k| {
+            ShardData::from_dataset(policy, data, shards[k], seeds[k])
+        }, shards.len())
+    }
+
+    /// [`Self::compute`] over the shard inputs `make(k)`, k < `n_shards` (at most one per
+    /// worker).
+    pub fn compute_with(
+        &mut self,
+        make: impl Fn(usize) -> Result<ShardData> + Sync,
+        n_shards: usize,
+    ) -> Result<FastStep> {
         let start = Instant::now();
         let (net, params, isa, vision) = (&self.net, &self.params, self.isa, &self.vision);
+        let make = &make;
         let outs: Vec<Result<(f64, usize, f64)>> = std::thread::scope(|s| {
             let handles: Vec<_> = self
                 .workers
                 .iter_mut()
-                .zip(shards)
-                .zip(seeds)
-                .map(|((w, idx), &seed)| {
-                    s.spawn(move || shard(net, params, isa, vision, policy, data, idx, seed, w))
+                .take(n_shards)
+                .enumerate()
+                .map(|(k, w)| {
+                    s.spawn(move || {
+                        let d = make(k)?;
+                        shard(net, params, isa, vision, &d, w)
+                    })
                 })
                 .collect();
             handles
@@ -283,51 +299,86 @@ impl FastBackend {
     }
 }
 
+/// One shard's inputs, as the network sees them.
+pub struct ShardData {
+    pub b: usize,
+    pub sample: Vec<f32>,
+    pub t: Vec<f32>,
+    pub cond: Vec<f32>,
+    pub target: Vec<f32>,
+    /// The condition tensor with the vision encoder's graph (image policies).
+    pub cond_graph: Option<Tensor>,
+    pub drop_seed: u64,
+}
+
+impl ShardData {
+    /// A batch given as observations and actions (dataset units), through the policy's data
+    /// side, drawing from `StdRng(seed)`.
+    pub fn from_obs(
+        policy: &Policy,
+        obs: &crate::policy::ObsBatch,
+        act: &Tensor,
+        (seed, drop_seed): (u64, u64),
+    ) -> Result<Self> {
+        let mut rng = StdRng::seed_from_u64(seed);
+        crate::nn::seed_dropout(drop_seed);
+        let ti = policy.training_inputs(obs, act, &mut rng, true)?;
+        Ok(Self {
+            b: act.dim(0)?,
+            sample: tensor_values(&ti.noisy)?,
+            t: tensor_values(&ti.timesteps)?,
+            cond: tensor_values(&ti.cond)?,
+            target: tensor_values(&ti.target)?,
+            cond_graph: policy.config().obs.has_images().then_some(ti.cond),
+            drop_seed,
+        })
+    }
+
+    /// The batch `idx` of `data` through the policy's data side (normalizer, vision encoder,
+    /// noise, timesteps), drawing from `StdRng(seed)`.
+    pub fn from_dataset(
+        policy: &Policy,
+        data: &SequenceDataset,
+        idx: &[usize],
+        (seed, drop_seed): (u64, u64),
+    ) -> Result<Self> {
+        let batch = data.batch(idx)?;
+        let (obs, act) = super::trainer::to_obs_batch(policy.config(), &batch, &Device::Cpu)?;
+        Self::from_obs(policy, &obs, &act, (seed, drop_seed))
+    }
+}
+
 /// One shard: returns (loss, samples, forward seconds); leaves its gradients in `w.grads`.
-#[allow(clippy::too_many_arguments)]
 fn shard(
     net: &TransformerNet,
     params: &[f32],
     isa: Isa,
     vision: &[(Range<usize>, Var)],
-    policy: &Policy,
-    data: &SequenceDataset,
-    idx: &[usize],
-    (seed, drop_seed): (u64, u64),
+    d: &ShardData,
     w: &mut Worker,
 ) -> Result<(f64, usize, f64)> {
-    let dev = Device::Cpu;
-    let batch = data.batch(idx)?;
-    let (obs, act) = super::trainer::to_obs_batch(&policy.config().clone(), &batch, &dev)?;
-    let mut rng = StdRng::seed_from_u64(seed);
-    crate::nn::seed_dropout(drop_seed);
     let tp = Instant::now();
-    let ti = policy.training_inputs(&obs, &act, &mut rng, true)?;
-    let b = idx.len();
-    let sample = tensor_values(&ti.noisy)?;
-    let t = tensor_values(&ti.timesteps)?;
-    let cond = tensor_values(&ti.cond)?;
-    let target = tensor_values(&ti.target)?;
     let input = Input {
-        b,
-        sample: &sample,
-        t: &t,
-        cond: Some(&cond),
+        b: d.b,
+        sample: &d.sample,
+        t: &d.t,
+        cond: Some(&d.cond),
     };
-    let mut mrng = MaskRng::new(drop_seed);
+    let mut mrng = MaskRng::new(d.drop_seed);
     net.forward(isa, params, &input, &mut w.tape, Some(&mut mrng))?;
     let pred = &w.tape.pred;
     let n = pred.len() as f64;
     let mut loss = 0f64;
     let mut dpred = vec![0f32; pred.len()];
-    for ((d, &p), &y) in dpred.iter_mut().zip(pred).zip(&target) {
+    for ((g, &p), &y) in dpred.iter_mut().zip(pred).zip(&d.target) {
         let e = p - y;
         loss += (e as f64) * (e as f64);
-        *d = (2.0 * e as f64 / n) as f32;
+        *g = (2.0 * e as f64 / n) as f32;
     }
     let loss = loss / n;
     let t_fwd = tp.elapsed().as_secs_f64();
     w.grads.iter_mut().for_each(|g| *g = 0.0);
+    let graph = d.cond_graph.as_ref().filter(|_| !vision.is_empty());
     net.backward(
         isa,
         params,
@@ -335,11 +386,11 @@ fn shard(
         &dpred,
         &mut w.grads,
         &mut w.tape,
-        !vision.is_empty(),
+        graph.is_some(),
     )?;
-    if !vision.is_empty() {
-        let dcond = Tensor::from_slice(&w.tape.dcond, ti.cond.dims(), &dev)?;
-        let surrogate = (&ti.cond * dcond)?.sum_all()?;
+    if let Some(cond) = graph {
+        let dcond = Tensor::from_slice(&w.tape.dcond, cond.dims(), &Device::Cpu)?;
+        let surrogate = (cond * dcond)?.sum_all()?;
         let gs = surrogate.backward()?;
         for (r, v) in vision {
             if let Some(g) = gs.get(v.as_tensor()) {
@@ -351,5 +402,5 @@ fn shard(
             }
         }
     }
-    Ok((loss, b, t_fwd))
+    Ok((loss, d.b, t_fwd))
 }

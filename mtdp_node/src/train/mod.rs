@@ -9,6 +9,7 @@
 //! - [`plot`]: the loss-curve PNG.
 
 pub mod config;
+pub mod bench;
 pub mod ema;
 pub mod fast;
 pub mod lr;

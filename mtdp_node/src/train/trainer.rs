@@ -860,6 +860,28 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         run.save_state()?;
         let _ = loss_curve(&out.join("loss.png"), &train_pts, &val_pts);
     }
+    // a run stopped by max_steps inside an epoch ends with a validation of where it stopped
+    // (a Ctrl-C stop does not wait for one)
+    if stopped && run.batch_in_epoch > 0 && run.step >= max_steps && !stop_requested() {
+        if let Some(v) = run.validate(&data.val)? {
+            val_pts.push((run.step, v));
+            log.row(&[
+                run.step.to_string(),
+                run.epoch.to_string(),
+                String::new(),
+                String::new(),
+                String::new(),
+                String::new(),
+                format!("{v:.6}"),
+                String::new(),
+                format!("{:.1}", t0.elapsed().as_secs_f64()),
+            ]);
+            if run.best_val.map(|b| v < b).unwrap_or(true) {
+                run.best_val = Some(v);
+                run.save_policy("best.safetensors", &[("train.val_loss", v.to_string())])?;
+            }
+        }
+    }
     run.save_policy("latest.safetensors", &[])?;
     run.save_state()?;
     let _ = loss_curve(&out.join("loss.png"), &train_pts, &val_pts);
