@@ -4,12 +4,13 @@
 //! Each loop is compiled three times, for AVX-512, for AVX2 + FMA and for the baseline, and
 //! the widest the CPU has runs (checked once).
 
-/// e^x for x in about [-87, 88] (clamped outside), branch-free: k = round(x log2 e) by the
+/// e^x for x up to 88 (clamped above; 0 below -87), branch-free: k = round(x log2 e) by the
 /// 1.5 * 2^23 trick, r = x - k ln 2 in two parts, a degree-6 polynomial of r, times 2^k
 /// built in the exponent bits.
 #[inline(always)]
 pub fn exp(x: f32) -> f32 {
     const MAGIC: f32 = 12_582_912.0;
+    let x0 = x;
     let x = x.clamp(-87.0, 88.0);
     let kf = x * std::f32::consts::LOG2_E + MAGIC;
     let ki = kf.to_bits().wrapping_sub(MAGIC.to_bits()) as i32;
@@ -20,7 +21,14 @@ pub fn exp(x: f32) -> f32 {
             + r * (0.5
                 + r * (0.166_666_67
                     + r * (0.041_666_83 + r * (0.008_333_6 + r * 0.001_388_9)))));
-    p * f32::from_bits((ki.wrapping_add(127) as u32) << 23)
+    let y = p * f32::from_bits((ki.wrapping_add(127) as u32) << 23);
+    // 0 below the range rather than ~1e-38: a masked attention score must give exactly 0,
+    // not a value whose products are denormal (each costs a microcode assist)
+    if x0 < -87.0 {
+        0.0
+    } else {
+        y
+    }
 }
 
 /// erf(x), branch-free (A&S 7.1.26).
@@ -163,6 +171,26 @@ vectorized!(
         }
     }
 );
+
+/// Makes this thread flush denormal results to zero and read denormal inputs as zero (the
+/// SSE / AVX control register's FTZ and DAZ bits). A training step meets values near 1e-38
+/// (attention tails, gradients of saturated activations) whose every operation would
+/// otherwise cost a microcode assist of ~100 cycles; their contribution is below f32's
+/// resolution of the sums they enter. No-op off x86-64.
+pub fn flush_denormals() {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let mut csr: u32 = 0;
+        // SAFETY: stmxcsr / ldmxcsr read and write this thread's MXCSR through a valid
+        // pointer to a local; setting FTZ (bit 15) and DAZ (bit 6) changes only how this
+        // thread rounds denormals. SSE is part of the x86-64 baseline.
+        unsafe {
+            std::arch::asm!("stmxcsr [{p}]", p = in(reg) &mut csr, options(nostack));
+            csr |= (1 << 15) | (1 << 6);
+            std::arch::asm!("ldmxcsr [{p}]", p = in(reg) &csr, options(nostack, readonly));
+        }
+    }
+}
 
 #[cfg(test)]
 mod tests {

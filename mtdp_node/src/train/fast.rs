@@ -160,6 +160,7 @@ impl FastBackend {
                 .enumerate()
                 .map(|(k, w)| {
                     s.spawn(move || {
+                        crate::engine::math::flush_denormals();
                         let d = make(k)?;
                         shard(net, params, isa, vision, &d, w)
                     })

@@ -382,10 +382,11 @@ impl ABlock {
 /// Blocking: K in chunks of [`KC_TILES`] tiles; per chunk, A blocks of up to 8 row tiles (as
 /// many as keep the block in L1), each swept over all column pairs of `B`, the B pair reused
 /// by every 32-row kernel of the block. The next A block is packed (into the other of two
-/// buffers) a few tiles after each kernel call, so that its reads from memory overlap the
-/// tile multiplications. `C` rows that start on a cache line are loaded and stored by the
-/// tiles themselves; for that, the columns are shifted by `lead` so that every column block
-/// starts on a line. Edge blocks and unaligned `C` go through a small buffer.
+/// buffers) a few tiles after each kernel call, which spreads its reads from memory over the
+/// sweep instead of stalling the tile unit for a whole block. `C` rows that start on a cache
+/// line are loaded and stored by the tiles themselves; for that, the columns are shifted by
+/// `lead` so that every column block starts on a line. Edge blocks and unaligned `C` go
+/// through a small buffer.
 ///
 /// # Safety
 /// [`usable`] returned true and the CPU has AVX-512 BF16; the slices hold the operands of `s`
