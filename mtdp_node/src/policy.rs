@@ -65,7 +65,6 @@ pub struct TrainingInputs {
     pub target: Tensor,
 }
 
-
 /// A policy, ready to predict (and, built over a `VarMap`, to train).
 pub struct Policy {
     cfg: PolicyConfig,

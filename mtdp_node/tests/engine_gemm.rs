@@ -350,6 +350,107 @@ fn bf16_rounds_to_nearest_even() {
     }
 }
 
+/// The bf16 paths round their inputs exactly like [`to_bf16`] (ties to even, NaN kept): a
+/// product with 1 gives the rounded value itself, through every packing of `A` and `B`.
+#[test]
+fn bf16_paths_round_like_to_bf16() {
+    let mut vals = vec![
+        1.0 + 1.0 / 256.0,
+        1.0 + 3.0 / 256.0,
+        -(1.0 + 1.0 / 256.0),
+        f32::from_bits(0x3f80_8001),
+        f32::from_bits(0x3f80_7fff),
+        f32::from_bits(0x4049_0fdb),
+        1e30,
+        -3e-30,
+        f32::INFINITY,
+        f32::NAN,
+    ];
+    vals.extend((0..40).map(|i| val(9, i) * 100.0));
+    let len = vals.len();
+    for isa in Isa::available() {
+        if isa.precision() != Precision::Bf16 {
+            continue;
+        }
+        for t in [Trans::N, Trans::T] {
+            // as B: C (1 x len) = [1] (1 x 1) * vals (1 x len), stored either way
+            let mut c = vec![0f32; len];
+            let ldb = if t == Trans::N { len } else { 1 };
+            gemm(
+                isa,
+                Trans::N,
+                t,
+                1,
+                len,
+                1,
+                &[1.0],
+                1,
+                &vals,
+                ldb,
+                &mut c,
+                len,
+                false,
+            );
+            // as A: C (len x 1) = vals (len x 1) * [1]
+            let mut d = vec![0f32; len];
+            let lda = if t == Trans::N { 1 } else { len };
+            gemm(
+                isa,
+                t,
+                Trans::N,
+                len,
+                1,
+                1,
+                &vals,
+                lda,
+                &[1.0],
+                1,
+                &mut d,
+                1,
+                false,
+            );
+            for (j, &x) in vals.iter().enumerate() {
+                let want = round_bf16(x);
+                for (what, got) in [("B", c[j]), ("A", d[j])] {
+                    assert!(
+                        got.to_bits() == want.to_bits() || (got.is_nan() && want.is_nan()),
+                        "{isa:?} {what} {t:?}: {x:e} -> {got:e}, want {want:e}"
+                    );
+                }
+            }
+        }
+        // and as the second value of a K pair
+        let mut c = vec![0f32; len];
+        let two: Vec<f32> = vec![0.0; len]
+            .into_iter()
+            .chain(vals.iter().copied())
+            .collect();
+        gemm(
+            isa,
+            Trans::N,
+            Trans::N,
+            1,
+            len,
+            2,
+            &[0.0, 1.0],
+            2,
+            &two,
+            len,
+            &mut c,
+            len,
+            false,
+        );
+        for (j, &x) in vals.iter().enumerate() {
+            let want = round_bf16(x);
+            assert!(
+                c[j].to_bits() == want.to_bits() || (c[j].is_nan() && want.is_nan()),
+                "{isa:?} pair: {x:e} -> {:e}, want {want:e}",
+                c[j]
+            );
+        }
+    }
+}
+
 #[test]
 fn best_bf16_path_is_amx_iff_available() {
     let paths = Isa::available();

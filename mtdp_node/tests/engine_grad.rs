@@ -189,7 +189,12 @@ fn engine_gradients_match_candle_autograd_for_every_transformer_family() {
             .model
             .forward_t(&c.sample, &c.t, Some(c.cond.as_tensor()), true)
             .unwrap();
-        let loss = (&pred - &c.target).unwrap().sqr().unwrap().mean_all().unwrap();
+        let loss = (&pred - &c.target)
+            .unwrap()
+            .sqr()
+            .unwrap()
+            .mean_all()
+            .unwrap();
         let gs = loss.backward().unwrap();
         let want_pred = values(&pred);
         let want_dcond = values(gs.get(c.cond.as_tensor()).unwrap());

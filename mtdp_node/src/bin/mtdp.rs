@@ -89,6 +89,14 @@ enum Cmd {
         #[arg(long)]
         quiet: bool,
     },
+    /// Draw training logs side by side: one panel per --panel (comma-separated train_log.csv
+    /// files, drawn blue, red, green, purple; training loss thin, validation thick).
+    PlotLogs {
+        #[arg(long, required = true)]
+        panel: Vec<String>,
+        #[arg(short, long)]
+        output: PathBuf,
+    },
     /// Time training steps of the fast engine on random batches of a training config's shapes
     /// (forward + backward + AdamW + EMA; see benches/compare.sh --train for PyTorch's side).
     BenchTrain {
@@ -226,6 +234,19 @@ fn run(cli: Cli) -> Result<()> {
             seed,
         } => predict(&checkpoint, &input, &output, &sampler, seed),
         Cmd::Bench(args) => bench(&args),
+        Cmd::PlotLogs { panel, output } => {
+            let panels = panel
+                .iter()
+                .map(|p| {
+                    p.split(',')
+                        .map(|f| mtdp::train::plot::read_log(std::path::Path::new(f)))
+                        .collect::<mtdp::Result<Vec<_>>>()
+                })
+                .collect::<mtdp::Result<Vec<_>>>()?;
+            mtdp::train::plot::compare_curves(&output, &panels)?;
+            println!("wrote {}", output.display());
+            Ok(())
+        }
         Cmd::BenchTrain {
             config,
             steps,

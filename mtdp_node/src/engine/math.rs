@@ -19,8 +19,7 @@ pub fn exp(x: f32) -> f32 {
     let p = 1.0
         + r * (1.0
             + r * (0.5
-                + r * (0.166_666_67
-                    + r * (0.041_666_83 + r * (0.008_333_6 + r * 0.001_388_9)))));
+                + r * (0.166_666_67 + r * (0.041_666_83 + r * (0.008_333_6 + r * 0.001_388_9)))));
     let y = p * f32::from_bits((ki.wrapping_add(127) as u32) << 23);
     // 0 below the range rather than ~1e-38: a masked attention score must give exactly 0,
     // not a value whose products are denormal (each costs a microcode assist)
@@ -235,12 +234,18 @@ mod tests {
         super::gelu(&x, &mut y);
         for (&v, &o) in x.iter().zip(&y) {
             let want = 0.5 * v as f64 * (1.0 + libm_erf(v as f64 / 2f64.sqrt()));
-            assert!((o as f64 - want).abs() < 1e-6 * want.abs().max(1.0), "gelu({v}) = {o}, want {want}");
+            assert!(
+                (o as f64 - want).abs() < 1e-6 * want.abs().max(1.0),
+                "gelu({v}) = {o}, want {want}"
+            );
         }
         super::mish(&x, &mut y);
         for (&v, &o) in x.iter().zip(&y) {
             let want = v as f64 * (v as f64).exp().ln_1p().tanh();
-            assert!((o as f64 - want).abs() < 1e-6 * want.abs().max(1.0), "mish({v}) = {o}, want {want}");
+            assert!(
+                (o as f64 - want).abs() < 1e-6 * want.abs().max(1.0),
+                "mish({v}) = {o}, want {want}"
+            );
         }
         // derivatives against central differences of the f64 definitions
         let mut d = vec![1f32; x.len()];
@@ -249,7 +254,10 @@ mod tests {
             let f = |z: f64| z * z.exp().ln_1p().tanh();
             let h = 1e-5f64;
             let want = (f(v as f64 + h) - f(v as f64 - h)) / (2.0 * h);
-            assert!((g as f64 - want).abs() < 1e-5, "mish'({v}) = {g}, want {want}");
+            assert!(
+                (g as f64 - want).abs() < 1e-5,
+                "mish'({v}) = {g}, want {want}"
+            );
         }
         let mut d = vec![1f32; x.len()];
         super::gelu_backward(&x, &mut d);
@@ -257,7 +265,10 @@ mod tests {
             let f = |z: f64| 0.5 * z * (1.0 + libm_erf(z / 2f64.sqrt()));
             let h = 1e-5f64;
             let want = (f(v as f64 + h) - f(v as f64 - h)) / (2.0 * h);
-            assert!((g as f64 - want).abs() < 1e-5, "gelu'({v}) = {g}, want {want}");
+            assert!(
+                (g as f64 - want).abs() < 1e-5,
+                "gelu'({v}) = {g}, want {want}"
+            );
         }
         let mut d = vec![1f32; x.len()];
         super::silu_backward(&x, &mut d);
@@ -265,7 +276,10 @@ mod tests {
             let f = |z: f64| z / (1.0 + (-z).exp());
             let h = 1e-5f64;
             let want = (f(v as f64 + h) - f(v as f64 - h)) / (2.0 * h);
-            assert!((g as f64 - want).abs() < 1e-5, "silu'({v}) = {g}, want {want}");
+            assert!(
+                (g as f64 - want).abs() < 1e-5,
+                "silu'({v}) = {g}, want {want}"
+            );
         }
     }
 }

@@ -49,10 +49,7 @@ impl Dense {
         let ws = self.w.start + r0 * self.inp;
         Self {
             w: ws..ws + n * self.inp,
-            b: self
-                .b
-                .as_ref()
-                .map(|b| b.start + r0..b.start + r0 + n),
+            b: self.b.as_ref().map(|b| b.start + r0..b.start + r0 + n),
             inp: self.inp,
             out: n,
         }
@@ -262,10 +259,23 @@ fn w_range(r: &Option<Range<usize>>) -> Range<usize> {
 
 /// `h = h * (1 + scale_s) + shift_s` in place, sample `s` owning rows `s*l .. (s+1)*l`;
 /// `m` (b, k*n) holds the modulation chunks, `shift` / `scale` are chunk indices.
-pub fn modulate(h: &mut [f32], b: usize, l: usize, n: usize, m: &[f32], mk: usize, shift: usize, scale: usize) {
+#[allow(clippy::too_many_arguments)]
+pub fn modulate(
+    h: &mut [f32],
+    b: usize,
+    l: usize,
+    n: usize,
+    m: &[f32],
+    mk: usize,
+    shift: usize,
+    scale: usize,
+) {
     for s in 0..b {
         let mrow = &m[s * mk * n..(s + 1) * mk * n];
-        let (sh, sc) = (&mrow[shift * n..(shift + 1) * n], &mrow[scale * n..(scale + 1) * n]);
+        let (sh, sc) = (
+            &mrow[shift * n..(shift + 1) * n],
+            &mrow[scale * n..(scale + 1) * n],
+        );
         for r in h[s * l * n..(s + 1) * l * n].chunks_exact_mut(n) {
             for ((v, a), c) in r.iter_mut().zip(sh).zip(sc) {
                 *v = *v * (1.0 + c) + a;
@@ -304,7 +314,14 @@ pub fn modulate_backward(
 }
 
 /// `x += gate_s * h` (gate chunk `gate` of `m`), or `x += h` without a gate.
-pub fn residual(x: &mut [f32], h: &[f32], b: usize, l: usize, n: usize, gate: Option<(&[f32], usize, usize)>) {
+pub fn residual(
+    x: &mut [f32],
+    h: &[f32],
+    b: usize,
+    l: usize,
+    n: usize,
+    gate: Option<(&[f32], usize, usize)>,
+) {
     match gate {
         None => x.iter_mut().zip(h).for_each(|(a, b)| *a += b),
         Some((m, mk, gi)) => {

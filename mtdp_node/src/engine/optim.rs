@@ -41,7 +41,11 @@ impl FlatAdamW {
     /// One update at learning rate `lr`; returns the gradient norm before clipping. A
     /// non-finite norm is an error and leaves everything unchanged.
     pub fn step(&mut self, p: &mut [f32], g: &[f32], lr: f64) -> Result<f64> {
-        let norm = g.iter().map(|&x| (x as f64) * (x as f64)).sum::<f64>().sqrt();
+        let norm = g
+            .iter()
+            .map(|&x| (x as f64) * (x as f64))
+            .sum::<f64>()
+            .sqrt();
         if !norm.is_finite() {
             return Err(Error::input(format!(
                 "gradient norm is {norm}: the loss diverged (lower the learning rate)"

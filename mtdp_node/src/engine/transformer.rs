@@ -27,9 +27,21 @@ enum Kind {
 
 #[derive(Clone, Debug)]
 enum SubKind {
-    SelfAttn { in_proj: Dense, out_proj: Dense, causal: bool },
-    CrossAttn { q: Dense, kv: Dense, out_proj: Dense, masked: bool },
-    Ffn { l1: Dense, l2: Dense },
+    SelfAttn {
+        in_proj: Dense,
+        out_proj: Dense,
+        causal: bool,
+    },
+    CrossAttn {
+        q: Dense,
+        kv: Dense,
+        out_proj: Dense,
+        masked: bool,
+    },
+    Ffn {
+        l1: Dense,
+        l2: Dense,
+    },
 }
 
 /// One pre-norm sublayer; `modulation` = chunk indices (shift, scale, gate) of the block's
@@ -69,7 +81,11 @@ enum Condition {
     /// MTDP: the memory and `c = cond_proj(flatten(memory))`.
     MemoryAndProj(CondPath, Dense),
     /// DP-DiT: `c = t_mlp2(silu(t_mlp0(temb))) + cond_emb(flatten(obs))`.
-    Dit { t0: Dense, t2: Dense, cond_emb: Option<Dense> },
+    Dit {
+        t0: Dense,
+        t2: Dense,
+        cond_emb: Option<Dense>,
+    },
 }
 
 #[derive(Clone, Debug)]
@@ -353,7 +369,7 @@ impl TransformerNet {
         let l = layout;
         let net = match cfg {
             ModelConfig::DpTransformer(c) => {
-                if !c.time_as_cond || (c.cond_dim == 0 && !c.time_as_cond) {
+                if !c.time_as_cond {
                     return Err(Error::config(
                         "engine: fast does not train the encoder-only DP-Transformer \
                          (time_as_cond: false); use engine: reference",
@@ -516,12 +532,12 @@ impl TransformerNet {
             let mut m = blk.ada.as_ref().map_or(0.0, |a| dense(a, b as f64));
             for s in &blk.subs {
                 m += match &s.kind {
-                    SubKind::SelfAttn { in_proj, out_proj, .. } => {
-                        dense(in_proj, r) + dense(out_proj, r)
-                    }
-                    SubKind::CrossAttn { q, kv, out_proj, .. } => {
-                        dense(q, r) + dense(kv, mrows) + dense(out_proj, r)
-                    }
+                    SubKind::SelfAttn {
+                        in_proj, out_proj, ..
+                    } => dense(in_proj, r) + dense(out_proj, r),
+                    SubKind::CrossAttn {
+                        q, kv, out_proj, ..
+                    } => dense(q, r) + dense(kv, mrows) + dense(out_proj, r),
                     SubKind::Ffn { l1, l2 } => dense(l1, r) + dense(l2, r),
                 };
             }
@@ -549,7 +565,11 @@ impl TransformerNet {
                 }
             }
         }
-        m += self.blocks.iter().map(|x| block_macs(x, rows, mem)).sum::<f64>();
+        m += self
+            .blocks
+            .iter()
+            .map(|x| block_macs(x, rows, mem))
+            .sum::<f64>();
         m += match &self.fin {
             Final::Norm(_, h) => dense(h, rows),
             Final::Modulated(a, h) => dense(a, b as f64) + dense(h, rows),
@@ -802,7 +822,11 @@ impl TransformerNet {
                         None => None,
                     };
                     sized(&mut st.y, rows * n);
-                    let mask = if *causal { self.causal.as_deref() } else { None };
+                    let mask = if *causal {
+                        self.causal.as_deref()
+                    } else {
+                        None
+                    };
                     ops::attention(
                         sh,
                         &st.qkv,
@@ -889,6 +913,7 @@ impl TransformerNet {
     /// Backward from `dpred` (b, l, output_dim) after [`Self::forward`] on the same tape: adds
     /// every parameter's gradient into `g`; with `want_dcond` also leaves d(cond) in
     /// `tape.dcond`.
+    #[allow(clippy::too_many_arguments)]
     pub fn backward(
         &self,
         isa: Isa,
@@ -916,7 +941,16 @@ impl TransformerNet {
         match &self.fin {
             Final::Norm(norm, head) => {
                 head.backward(isa, p, &t.fin_h, dpred, rows, Some(&mut t.dh), false, g);
-                norm.backward(p, &t.fin_norm, &t.dh, rows, &mut t.dx, false, g, &mut t.scratch);
+                norm.backward(
+                    p,
+                    &t.fin_norm,
+                    &t.dh,
+                    rows,
+                    &mut t.dx,
+                    false,
+                    g,
+                    &mut t.scratch,
+                );
             }
             Final::Modulated(ada, head) => {
                 head.backward(isa, p, &t.fin_h, dpred, rows, Some(&mut t.dh), false, g);
@@ -933,7 +967,16 @@ impl TransformerNet {
                     0,
                     1,
                 );
-                Norm::plain(n).backward(p, &t.fin_norm, &t.dh, rows, &mut t.dx, false, g, &mut t.scratch);
+                Norm::plain(n).backward(
+                    p,
+                    &t.fin_norm,
+                    &t.dh,
+                    rows,
+                    &mut t.dx,
+                    false,
+                    g,
+                    &mut t.scratch,
+                );
                 ada.backward(isa, p, &t.silu_c, &t.dm, b, Some(&mut t.dsilu_c), true, g);
             }
         }
@@ -995,7 +1038,16 @@ impl TransformerNet {
                 t.dc.copy_from_slice(&dsilu_c);
                 ops::silu_backward(&t.c, &mut t.dc);
                 sized(&mut t.dh, b * n);
-                t2.backward(isa, p, &t.dit_h1, &t.dc, b, Some(&mut t.dh[..b * n]), false, g);
+                t2.backward(
+                    isa,
+                    p,
+                    &t.dit_h1,
+                    &t.dc,
+                    b,
+                    Some(&mut t.dh[..b * n]),
+                    false,
+                    g,
+                );
                 ops::silu_backward(&t.dit_h0, &mut t.dh[..b * n]);
                 t0.backward(isa, p, &t.temb, &t.dh[..b * n], b, None, false, g);
                 if let (Some(e), Some(cond)) = (cond_emb, inp.cond) {
@@ -1028,9 +1080,27 @@ impl TransformerNet {
         match &cp.encoder {
             CondEncoder::Mlp(a, c) => {
                 sized(&mut t.dbig, b * s * 4 * n);
-                c.backward(isa, p, &t.enc_g, dmemory, b * s, Some(&mut t.dbig), false, g);
+                c.backward(
+                    isa,
+                    p,
+                    &t.enc_g,
+                    dmemory,
+                    b * s,
+                    Some(&mut t.dbig),
+                    false,
+                    g,
+                );
                 ops::mish_backward(&t.enc_a, &mut t.dbig);
-                a.backward(isa, p, &t.tokens, &t.dbig, b * s, Some(&mut t.dtok), false, g);
+                a.backward(
+                    isa,
+                    p,
+                    &t.tokens,
+                    &t.dbig,
+                    b * s,
+                    Some(&mut t.dtok),
+                    false,
+                    g,
+                );
             }
             CondEncoder::Layers(layers) => {
                 let mut dx = dmemory.to_vec();
@@ -1225,4 +1295,3 @@ impl TransformerNet {
         }
     }
 }
-

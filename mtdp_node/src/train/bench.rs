@@ -37,7 +37,11 @@ pub struct TrainBenchReport {
     pub peak_fraction: Option<f64>,
 }
 
-fn random_obs(cfg: &TrainConfig, b: usize, rng: &mut rand::rngs::StdRng) -> Result<(ObsBatch, Tensor)> {
+fn random_obs(
+    cfg: &TrainConfig,
+    b: usize,
+    rng: &mut rand::rngs::StdRng,
+) -> Result<(ObsBatch, Tensor)> {
     let p = &cfg.policy;
     let dev = Device::Cpu;
     let mut obs = ObsBatch::default();
@@ -47,8 +51,10 @@ fn random_obs(cfg: &TrainConfig, b: usize, rng: &mut rand::rngs::StdRng) -> Resu
             .insert(c.name.clone(), ((x * 0.2)? + 0.5)?.clamp(0f32, 1f32)?);
     }
     for l in &p.obs.low_dim {
-        obs.low_dim
-            .insert(l.name.clone(), randn(rng, &[b, p.n_obs_steps, l.dim], &dev)?);
+        obs.low_dim.insert(
+            l.name.clone(),
+            randn(rng, &[b, p.n_obs_steps, l.dim], &dev)?,
+        );
     }
     Ok((obs, randn(rng, &[b, p.horizon, p.action_dim], &dev)?))
 }
@@ -105,7 +111,10 @@ pub fn bench_train(cfg: &TrainConfig, steps: usize, warmup: usize) -> Result<Tra
             shards.len(),
         )?;
         if !st.loss.is_finite() {
-            return Err(Error::input(format!("bench-train: loss is {} at step {i}", st.loss)));
+            return Err(Error::input(format!(
+                "bench-train: loss is {} at step {i}",
+                st.loss
+            )));
         }
         fast.apply(1e-4)?;
         if i >= warmup {
@@ -116,14 +125,16 @@ pub fn bench_train(cfg: &TrainConfig, steps: usize, warmup: usize) -> Result<Tra
     let med = times.get(times.len() / 2).copied().unwrap_or(f64::NAN);
     let flops = 2.0 * fast.macs_per_sample() * b as f64;
     let gflops = flops / med / 1e9;
-    let peak = (isa == Isa::Amx)
-        .then(amx_peak_gflops)
-        .flatten()
-        .map(|p| p * workers.min(std::thread::available_parallelism().map_or(1, |n| n.get())) as f64);
+    let peak = (isa == Isa::Amx).then(amx_peak_gflops).flatten().map(|p| {
+        p * workers.min(std::thread::available_parallelism().map_or(1, |n| n.get())) as f64
+    });
     Ok(TrainBenchReport {
         name: cfg.name.clone(),
         model: p.model.family().to_string()
-            + &p.model.variant().map(|v| format!(":{v}")).unwrap_or_default(),
+            + &p.model
+                .variant()
+                .map(|v| format!(":{v}"))
+                .unwrap_or_default(),
         batch: b,
         workers,
         engine: "fast".into(),

@@ -137,9 +137,10 @@ impl FastBackend {
         shards: &[&[usize]],
         seeds: &[(u64, u64)],
     ) -> Result<FastStep> {
-        self.compute_with(|k| {
-            ShardData::from_dataset(policy, data, shards[k], seeds[k])
-        }, shards.len())
+        self.compute_with(
+            |k| ShardData::from_dataset(policy, data, shards[k], seeds[k]),
+            shards.len(),
+        )
     }
 
     /// [`Self::compute`] over the shard inputs `make(k)`, k < `n_shards` (at most one per

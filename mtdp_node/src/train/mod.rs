@@ -8,8 +8,8 @@
 //!   validation, logs, resume, Ctrl-C.
 //! - [`plot`]: the loss-curve PNG.
 
-pub mod config;
 pub mod bench;
+pub mod config;
 pub mod ema;
 pub mod fast;
 pub mod lr;

@@ -505,11 +505,16 @@ impl Run<'_> {
             ));
         }
         for key in ["engine", "precision"] {
-            let ours = &self.engine_meta.iter().find(|(k, _)| *k == key).map(|(_, v)| v.clone());
+            let ours = &self
+                .engine_meta
+                .iter()
+                .find(|(k, _)| *k == key)
+                .map(|(_, v)| v.clone());
             // states written before the fast engine existed are the reference engine's, f32
-            let saved = meta.get(key).cloned().unwrap_or_else(|| {
-                if key == "engine" { "reference" } else { "f32" }.to_string()
-            });
+            let saved = meta
+                .get(key)
+                .cloned()
+                .unwrap_or_else(|| if key == "engine" { "reference" } else { "f32" }.to_string());
             if ours.as_ref() != Some(&saved) {
                 return Err(Error::checkpoint(
                     &path,
