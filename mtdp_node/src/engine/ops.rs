@@ -178,25 +178,19 @@ impl Norm {
         let n = self.n;
         t.xhat.resize(rows * n, 0.0);
         t.rstd.resize(rows, 0.0);
-        for r in 0..rows {
-            let xr = &x[r * n..(r + 1) * n];
-            let mean = xr.iter().sum::<f32>() / n as f32;
-            let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n as f32;
-            let rstd = 1.0 / (var + self.eps).sqrt();
-            t.rstd[r] = rstd;
-            let xh = &mut t.xhat[r * n..(r + 1) * n];
-            let yr = &mut y[r * n..(r + 1) * n];
-            for ((h, o), v) in xh.iter_mut().zip(yr.iter_mut()).zip(xr) {
-                *h = (v - mean) * rstd;
-                *o = *h;
-            }
-            if let (Some(w), Some(b)) = (&self.w, &self.b) {
-                let (w, b) = (&p[w.clone()], &p[b.clone()]);
-                for ((o, w), b) in yr.iter_mut().zip(w).zip(b) {
-                    *o = *o * w + b;
-                }
-            }
-        }
+        let wb = match (&self.w, &self.b) {
+            (Some(w), Some(b)) => Some((&p[w.clone()], &p[b.clone()])),
+            _ => None,
+        };
+        norm_forward(
+            n,
+            self.eps,
+            wb,
+            &x[..rows * n],
+            &mut y[..rows * n],
+            &mut t.xhat[..rows * n],
+            &mut t.rstd[..rows],
+        );
     }
 
     /// dx from dy (written, or added with `acc`); adds the affine parameters' gradients.
@@ -214,48 +208,163 @@ impl Norm {
     ) {
         let n = self.n;
         scratch.resize(n, 0.0);
-        for r in 0..rows {
-            let xh = &t.xhat[r * n..(r + 1) * n];
-            let dyr = &dy[r * n..(r + 1) * n];
-            let dxh = &mut scratch[..];
-            match (&self.w, &self.b) {
-                (Some(w), Some(b)) => {
-                    let w = &p[w.clone()];
-                    for ((d, y), w) in dxh.iter_mut().zip(dyr).zip(w) {
-                        *d = y * w;
-                    }
-                    for ((g, y), h) in g[w_range(&self.w)].iter_mut().zip(dyr).zip(xh) {
-                        *g += y * h;
-                    }
-                    for (g, y) in g[b.clone()].iter_mut().zip(dyr) {
-                        *g += y;
+        if let (Some(w), Some(b)) = (&self.w, &self.b) {
+            // the affine parameters' gradients, then dy * w as the x-hat gradient
+            let (gw, gb) = split_two(g, w.clone(), b.clone());
+            norm_affine_grads(n, &dy[..rows * n], &t.xhat[..rows * n], gw, gb);
+        }
+        let w = self.w.as_ref().map(|w| &p[w.clone()]);
+        norm_backward(
+            n,
+            w,
+            &t.xhat[..rows * n],
+            &t.rstd[..rows],
+            &dy[..rows * n],
+            &mut dx[..rows * n],
+            acc,
+            scratch,
+        );
+    }
+}
+
+/// Two disjoint ranges of `g`, mutably.
+fn split_two(g: &mut [f32], a: Range<usize>, b: Range<usize>) -> (&mut [f32], &mut [f32]) {
+    if a.start < b.start {
+        let (lo, hi) = g.split_at_mut(b.start);
+        (&mut lo[a], &mut hi[..b.len()])
+    } else {
+        let (lo, hi) = g.split_at_mut(a.start);
+        let bl = b.len();
+        (&mut hi[..a.len()], &mut lo[b.start..b.start + bl])
+    }
+}
+
+/// Sum of `x`, in 16 lanes.
+#[inline(always)]
+fn lsum(x: &[f32]) -> f32 {
+    let mut acc = [0f32; 16];
+    let mut it = x.chunks_exact(16);
+    for c in &mut it {
+        for t in 0..16 {
+            acc[t] += c[t];
+        }
+    }
+    hsum(acc) + it.remainder().iter().sum::<f32>()
+}
+
+/// Sum of `a * b`, in 16 lanes.
+#[inline(always)]
+fn ldot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0f32; 16];
+    let (mut ia, mut ib) = (a.chunks_exact(16), b.chunks_exact(16));
+    for (x, y) in (&mut ia).zip(&mut ib) {
+        for t in 0..16 {
+            acc[t] += x[t] * y[t];
+        }
+    }
+    hsum(acc)
+        + ia
+            .remainder()
+            .iter()
+            .zip(ib.remainder())
+            .map(|(x, y)| x * y)
+            .sum::<f32>()
+}
+
+vectorized!(
+    #[allow(clippy::too_many_arguments)]
+    norm_forward(
+        n: usize,
+        eps: f32,
+        wb: Option<(&[f32], &[f32])>,
+        x: &[f32],
+        y: &mut [f32],
+        xhat: &mut [f32],
+        rstd: &mut [f32]
+    ) {
+        for (((xr, yr), xh), rs) in x
+            .chunks_exact(n)
+            .zip(y.chunks_exact_mut(n))
+            .zip(xhat.chunks_exact_mut(n))
+            .zip(rstd.iter_mut())
+        {
+            let mean = lsum(xr) / n as f32;
+            for (h, &v) in xh.iter_mut().zip(xr) {
+                *h = v - mean;
+            }
+            let var = ldot(xh, xh) / n as f32;
+            let r = 1.0 / (var + eps).sqrt();
+            *rs = r;
+            match wb {
+                Some((w, b)) => {
+                    for (((h, o), &w), &b) in xh.iter_mut().zip(yr.iter_mut()).zip(w).zip(b) {
+                        *h *= r;
+                        *o = *h * w + b;
                     }
                 }
-                _ => dxh.copy_from_slice(dyr),
-            }
-            let (mut s1, mut s2) = (0f32, 0f32);
-            for (d, h) in dxh.iter().zip(xh) {
-                s1 += d;
-                s2 += d * h;
-            }
-            let (m1, m2) = (s1 / n as f32, s2 / n as f32);
-            let rstd = t.rstd[r];
-            let dxr = &mut dx[r * n..(r + 1) * n];
-            for ((o, d), h) in dxr.iter_mut().zip(dxh.iter()).zip(xh) {
-                let v = rstd * (d - m1 - h * m2);
-                if acc {
-                    *o += v;
-                } else {
-                    *o = v;
+                None => {
+                    for (h, o) in xh.iter_mut().zip(yr.iter_mut()) {
+                        *h *= r;
+                        *o = *h;
+                    }
                 }
             }
         }
     }
-}
+);
 
-fn w_range(r: &Option<Range<usize>>) -> Range<usize> {
-    r.clone().unwrap_or(0..0)
-}
+vectorized!(
+    norm_affine_grads(n: usize, dy: &[f32], xhat: &[f32], gw: &mut [f32], gb: &mut [f32]) {
+        for (dyr, xh) in dy.chunks_exact(n).zip(xhat.chunks_exact(n)) {
+            for (((gw, gb), &d), &h) in gw.iter_mut().zip(gb.iter_mut()).zip(dyr).zip(xh) {
+                *gw += d * h;
+                *gb += d;
+            }
+        }
+    }
+);
+
+vectorized!(
+    #[allow(clippy::too_many_arguments)]
+    norm_backward(
+        n: usize,
+        w: Option<&[f32]>,
+        xhat: &[f32],
+        rstd: &[f32],
+        dy: &[f32],
+        dx: &mut [f32],
+        acc: bool,
+        dxh: &mut [f32]
+    ) {
+        for (((xh, &rs), dyr), dxr) in xhat
+            .chunks_exact(n)
+            .zip(rstd)
+            .zip(dy.chunks_exact(n))
+            .zip(dx.chunks_exact_mut(n))
+        {
+            match w {
+                Some(w) => {
+                    for ((d, &y), &w) in dxh.iter_mut().zip(dyr).zip(w) {
+                        *d = y * w;
+                    }
+                }
+                None => dxh.copy_from_slice(dyr),
+            }
+            let m1 = lsum(dxh) / n as f32;
+            let m2 = ldot(dxh, xh) / n as f32;
+            if acc {
+                for ((o, &d), &h) in dxr.iter_mut().zip(dxh.iter()).zip(xh) {
+                    *o += rs * (d - m1 - h * m2);
+                }
+            } else {
+                for ((o, &d), &h) in dxr.iter_mut().zip(dxh.iter()).zip(xh) {
+                    *o = rs * (d - m1 - h * m2);
+                }
+            }
+        }
+    }
+);
+
 
 /// `h = h * (1 + scale_s) + shift_s` in place, sample `s` owning rows `s*l .. (s+1)*l`;
 /// `m` (b, k*n) holds the modulation chunks, `shift` / `scale` are chunk indices.

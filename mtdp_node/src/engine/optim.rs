@@ -63,19 +63,25 @@ impl FlatAdamW {
         let (lr32, eps) = (lr as f32, self.cfg.eps as f32);
         let wd = (1.0 - lr * self.cfg.weight_decay) as f32;
         let total = p.len();
+        let c = AdamConsts {
+            clip,
+            b1,
+            b2,
+            bc1,
+            bc2,
+            lr: lr32,
+            eps,
+            wd,
+        };
         let mut update = |r: Range<usize>, decay: bool| {
-            let (pp, gg) = (&mut p[r.clone()], &g[r.clone()]);
-            let (mm, vv) = (&mut self.m[r.clone()], &mut self.v[r]);
-            for (((p, &g), m), v) in pp.iter_mut().zip(gg).zip(mm).zip(vv) {
-                let g = g * clip;
-                *m = *m * b1 + g * (1.0 - b1);
-                *v = *v * b2 + g * g * (1.0 - b2);
-                if decay {
-                    *p *= wd;
-                }
-                let u = (*m / bc1) / ((*v / bc2).sqrt() + eps);
-                *p -= u * lr32;
-            }
+            adam_update(
+                c,
+                decay,
+                &mut p[r.clone()],
+                &g[r.clone()],
+                &mut self.m[r.clone()],
+                &mut self.v[r],
+            );
         };
         let mut at = 0;
         let decay_on = self.cfg.weight_decay > 0.0;
@@ -92,6 +98,42 @@ impl FlatAdamW {
         Ok(norm)
     }
 }
+
+/// The per-step constants of an AdamW update.
+#[derive(Clone, Copy, Debug)]
+pub struct AdamConsts {
+    clip: f32,
+    b1: f32,
+    b2: f32,
+    bc1: f32,
+    bc2: f32,
+    lr: f32,
+    eps: f32,
+    wd: f32,
+}
+
+crate::engine::math::vectorized!(
+    adam_update(c: AdamConsts, decay: bool, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+        for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+            let g = g * c.clip;
+            *m = *m * c.b1 + g * (1.0 - c.b1);
+            *v = *v * c.b2 + g * g * (1.0 - c.b2);
+            if decay {
+                *p *= c.wd;
+            }
+            let u = (*m / c.bc1) / ((*v / c.bc2).sqrt() + c.eps);
+            *p -= u * c.lr;
+        }
+    }
+);
+
+crate::engine::math::vectorized!(
+    ema_update(a: f32, b: f32, e: &mut [f32], p: &[f32]) {
+        for (e, &x) in e.iter_mut().zip(p) {
+            *e = *e * a + x * b;
+        }
+    }
+);
 
 /// The EMA of a flat buffer (diffusion_policy's `EMAModel` schedule, [`EmaConfig::decay`]).
 #[derive(Clone, Debug)]
@@ -114,9 +156,7 @@ impl FlatEma {
     pub fn update(&mut self, p: &[f32]) -> f64 {
         let d = self.cfg.decay(self.updates);
         let (a, b) = (d as f32, (1.0 - d) as f32);
-        for (e, &x) in self.weights.iter_mut().zip(p) {
-            *e = *e * a + x * b;
-        }
+        ema_update(a, b, &mut self.weights, p);
         self.updates += 1;
         d
     }

@@ -125,9 +125,12 @@ pub fn bench_train(cfg: &TrainConfig, steps: usize, warmup: usize) -> Result<Tra
     let med = times.get(times.len() / 2).copied().unwrap_or(f64::NAN);
     let flops = 2.0 * fast.macs_per_sample() * b as f64;
     let gflops = flops / med / 1e9;
-    let peak = (isa == Isa::Amx).then(amx_peak_gflops).flatten().map(|p| {
-        p * workers.min(std::thread::available_parallelism().map_or(1, |n| n.get())) as f64
-    });
+    let peak = (isa == Isa::Amx)
+        .then(crate::engine::gemm::bench::amx_peak_gflops)
+        .flatten()
+        .map(|p| {
+            p * workers.min(std::thread::available_parallelism().map_or(1, |n| n.get())) as f64
+        });
     Ok(TrainBenchReport {
         name: cfg.name.clone(),
         model: p.model.family().to_string()
@@ -148,9 +151,4 @@ pub fn bench_train(cfg: &TrainConfig, steps: usize, warmup: usize) -> Result<Tra
         peak_gflops: peak,
         peak_fraction: peak.map(|p| gflops / p),
     })
-}
-
-/// The AMX register-loop peak of one core, GFLOP/s (none yet: the GEMM bench measures it).
-fn amx_peak_gflops() -> Option<f64> {
-    None
 }

@@ -153,27 +153,30 @@ impl FastBackend {
         let start = Instant::now();
         let (net, params, isa, vision) = (&self.net, &self.params, self.isa, &self.vision);
         let make = &make;
+
+        let run = move |k: usize, w: &mut Worker| {
+            crate::engine::math::flush_denormals();
+            let d = make(k)?;
+            shard(net, params, isa, vision, &d, w)
+        };
+        let run = &run;
+        // shard 0 on this thread, the others on their own
+        let mut ws = self.workers.iter_mut().take(n_shards.max(1));
+        let w0 = ws.next();
         let outs: Vec<Result<(f64, usize, f64)>> = std::thread::scope(|s| {
-            let handles: Vec<_> = self
-                .workers
-                .iter_mut()
-                .take(n_shards)
+            let handles: Vec<_> = ws
                 .enumerate()
-                .map(|(k, w)| {
-                    s.spawn(move || {
-                        crate::engine::math::flush_denormals();
-                        let d = make(k)?;
-                        shard(net, params, isa, vision, &d, w)
-                    })
-                })
+                .map(|(k, w)| s.spawn(move || run(k + 1, w)))
                 .collect();
-            handles
-                .into_iter()
-                .map(|h| {
-                    h.join()
-                        .unwrap_or_else(|_| Err(Error::input("a training worker thread panicked")))
-                })
-                .collect()
+            let mut outs = vec![match w0 {
+                Some(w) => run(0, w),
+                None => Err(Error::input("the fast engine has no worker")),
+            }];
+            outs.extend(handles.into_iter().map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(Error::input("a training worker thread panicked")))
+            }));
+            outs
         });
         let outs: Vec<(f64, usize, f64)> = outs.into_iter().collect::<Result<_>>()?;
         let total: usize = outs.iter().map(|o| o.1).sum();

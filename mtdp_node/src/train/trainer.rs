@@ -799,12 +799,23 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
                 t_opt,
             } = run.train_step(&data.train, plan.batch(run.batch_in_epoch), lr)?;
             if opts.profile {
+                let total = t_fwd + t_bwd + t_opt;
+                // the dense layers' rate, on the fast engine (which counts its FLOPs)
+                let rate = match &run.engine {
+                    EngineState::Fast(f) => format!(
+                        ", {:.1} GFLOP/s",
+                        2.0 * f.macs_per_sample() * samples as f64 / total / 1e9
+                    ),
+                    EngineState::Reference { .. } => String::new(),
+                };
                 eprintln!(
-                    "step {}: forward {:.1} ms, backward {:.1} ms, optimizer+ema {:.1} ms",
+                    "step {}: forward {:.1} ms, backward {:.1} ms, optimizer+ema {:.1} ms, \
+                     total {:.1} ms{rate}",
                     run.step,
                     t_fwd * 1e3,
                     t_bwd * 1e3,
-                    t_opt * 1e3
+                    t_opt * 1e3,
+                    total * 1e3
                 );
             }
             run.step += 1;
