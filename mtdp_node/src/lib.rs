@@ -6,7 +6,9 @@
 //! - [`nn`]: layers shared by the networks (attention with PyTorch weight names,
 //!   transformer layers, adaLN-Zero modulation, 1-D conv blocks).
 //! - [`model`]: the noise-prediction networks (DP-Transformer, DP-UNet, MTDP, DP-DiT, MUDP).
-//! - [`fast`]: the batch-1 inference path of the transformer family (plain f32 kernels).
+//! - [`fast`]: the batch-1 inference path of every family (plain f32 kernels).
+//! - [`engine`]: the fast training engine: forward and hand-written backward of the
+//!   transformer families over bf16 (AMX / AVX-512 BF16) or f32 GEMMs, fused AdamW and EMA.
 //! - [`vision`]: the image encoder (ResNet-18, GroupNorm option, pooling heads, crops).
 //! - [`dataset`]: training datasets (replay-buffer zarr, robomimic HDF5) and sequence sampling.
 //! - [`normalizer`]: diffusion_policy's LinearNormalizer.

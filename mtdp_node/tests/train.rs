@@ -451,3 +451,121 @@ fn bad_dataset_errors_name_the_file_and_key() {
     assert!(e.contains("missing.zarr"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Both engines train the same config: the run's metadata names the engine, precision and GEMM
+/// path; the reference engine resumes exactly too; `--resume` under the other engine is
+/// refused with the reason; an f32 fast run and the reference run start from the same weights
+/// and stay close (same batches, same noise; only rounding differs).
+#[test]
+fn engines_record_themselves_and_resume_only_as_themselves() {
+    use mtdp::train::config::{Engine, PrecisionChoice};
+    let dir = tmp("engines");
+    make_data(&dir);
+    let base = config(&dir, "zarr", "state", 20);
+    let run = |engine: Engine, precision: PrecisionChoice, out: &str, steps: u64, resume: bool| {
+        let mut cfg = base.clone();
+        cfg.engine = Some(engine);
+        cfg.precision = precision;
+        train(
+            &cfg,
+            &TrainOptions {
+                out_dir: Some(dir.join(out)),
+                max_steps: Some(steps),
+                resume,
+                ..Default::default()
+            },
+        )
+    };
+    run(Engine::Reference, PrecisionChoice::F32, "ref", 12, false).unwrap();
+    run(
+        Engine::Reference,
+        PrecisionChoice::F32,
+        "ref_split",
+        6,
+        false,
+    )
+    .unwrap();
+    run(
+        Engine::Reference,
+        PrecisionChoice::F32,
+        "ref_split",
+        12,
+        true,
+    )
+    .unwrap();
+    let d = max_weight_diff(&dir.join("ref"), &dir.join("ref_split"));
+    assert!(d <= 1e-6, "reference engine: resumed weights differ by {d}");
+    run(Engine::Fast, PrecisionChoice::F32, "fast", 12, false).unwrap();
+    let d = max_weight_diff(&dir.join("ref"), &dir.join("fast"));
+    assert!(
+        d > 0.0 && d < 2e-3,
+        "fast f32 and reference after 12 steps differ by {d}"
+    );
+    let meta = |out: &str| {
+        let bytes = std::fs::read(dir.join(out).join("latest.safetensors")).unwrap();
+        let (_, m) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+        m.metadata().clone().unwrap_or_default()
+    };
+    let m = meta("fast");
+    assert_eq!(m.get("mtdp.train.engine").map(String::as_str), Some("fast"));
+    assert_eq!(
+        m.get("mtdp.train.precision").map(String::as_str),
+        Some("f32")
+    );
+    assert!(m.contains_key("mtdp.train.isa"), "{m:?}");
+    assert_eq!(
+        meta("ref").get("mtdp.train.engine").map(String::as_str),
+        Some("reference")
+    );
+    // another engine (or precision) on --resume is refused, naming what the state has
+    let e = run(Engine::Reference, PrecisionChoice::F32, "fast", 18, true)
+        .err()
+        .unwrap();
+    assert!(e.to_string().contains("engine: fast"), "{e}");
+    // the reference engine has no bf16
+    let e = run(
+        Engine::Reference,
+        PrecisionChoice::Bf16,
+        "refbf16",
+        2,
+        false,
+    )
+    .err()
+    .unwrap();
+    assert!(e.to_string().contains("engine: fast"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A diverging run stops at the step whose loss is not finite, with a message naming it and
+/// how to go on; the UNet families are refused by `engine: fast` with the engine to use.
+#[test]
+fn divergence_names_the_step_and_unsupported_families_name_the_engine() {
+    let dir = tmp("diverge");
+    make_data(&dir);
+    let mut cfg = config(&dir, "zarr", "state", 20);
+    cfg.optimizer.lr = 1e12;
+    cfg.lr_warmup_steps = 0;
+    let e = train(
+        &cfg,
+        &TrainOptions {
+            out_dir: Some(dir.join("run")),
+            max_steps: Some(40),
+            ..Default::default()
+        },
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(
+        e.contains("at step") || e.contains("gradient norm"),
+        "divergence error: {e}"
+    );
+    let mut unet = config(&dir, "zarr", "state", 20);
+    unet.engine = Some(mtdp::train::config::Engine::Fast);
+    unet.policy.model = mtdp::presets::policy_config("tiny", "dp_unet")
+        .unwrap()
+        .model;
+    let e = unet.resolved_engine().err().unwrap().to_string();
+    assert!(e.contains("engine: reference"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}

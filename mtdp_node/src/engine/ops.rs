@@ -263,8 +263,7 @@ fn ldot(a: &[f32], b: &[f32]) -> f32 {
         }
     }
     hsum(acc)
-        + ia
-            .remainder()
+        + ia.remainder()
             .iter()
             .zip(ib.remainder())
             .map(|(x, y)| x * y)
@@ -364,7 +363,6 @@ vectorized!(
         }
     }
 );
-
 
 /// `h = h * (1 + scale_s) + shift_s` in place, sample `s` owning rows `s*l .. (s+1)*l`;
 /// `m` (b, k*n) holds the modulation chunks, `shift` / `scale` are chunk indices.

@@ -6,7 +6,9 @@
 //! - [`ema`]: the EMA of the weights (the weights that are evaluated and shipped).
 //! - [`trainer`]: the loop: batches (data-parallel over the cores), loss, checkpoints,
 //!   validation, logs, resume, Ctrl-C.
-//! - [`plot`]: the loss-curve PNG.
+//! - [`fast`]: the training step on the fast engine ([`crate::engine`]).
+//! - [`bench`]: the fast engine's step on random batches (`mtdp bench-train`).
+//! - [`plot`]: the loss-curve PNGs.
 
 pub mod bench;
 pub mod config;
