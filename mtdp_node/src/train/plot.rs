@@ -114,7 +114,8 @@ const RUN_COLORS: [RGBColor; 4] = [
 ];
 
 /// Panels side by side, each comparing runs (train, val) on one log-loss axis: run `i` in
-/// color `i` (blue, red, green, purple), training loss thin and faded, validation loss thick.
+/// color `i` (blue, red, green, purple), training loss thin and faded, validation loss thick
+/// (each later run narrower, drawn on top).
 pub fn compare_curves(path: &Path, panels: &[Vec<(Series, Series)>]) -> Result<()> {
     let (pw, h) = (640i32, 480i32);
     let w = pw * panels.len().max(1) as i32;
@@ -183,14 +184,20 @@ pub fn compare_curves(path: &Path, panels: &[Vec<(Series, Series)>]) -> Result<(
                 ShapeStyle::from(&c.mix(0.35)).stroke_width(1),
             ))
             .map_err(|e| err(e.to_string()))?;
+            // later runs drawn narrower on top, so that equal curves stay visible
+            let width = 6u32.saturating_sub(2 * ri as u32).max(2);
             root.draw(&PathElement::new(
                 line(val),
-                ShapeStyle::from(&c).stroke_width(3),
+                ShapeStyle::from(&c).stroke_width(width),
             ))
             .map_err(|e| err(e.to_string()))?;
             for &(s, l) in val.iter().filter(|(_, l)| l.is_finite() && *l > 0.0) {
-                root.draw(&Circle::new(map(s, l), 4, ShapeStyle::from(&c).filled()))
-                    .map_err(|e| err(e.to_string()))?;
+                root.draw(&Circle::new(
+                    map(s, l),
+                    width as i32 + 2,
+                    ShapeStyle::from(&c).filled(),
+                ))
+                .map_err(|e| err(e.to_string()))?;
             }
         }
     }
