@@ -125,6 +125,27 @@ vectorized!(
 );
 
 vectorized!(
+    /// GELU and its derivative in one pass: `y = gelu(x)`, then `x` is overwritten with
+    /// `gelu'(x)` (what the backward multiplies by; the pre-activation is not needed again).
+    gelu_keep_grad(x: &mut [f32], y: &mut [f32]) {
+        for (o, v) in y.iter_mut().zip(x.iter_mut()) {
+            let cdf = 0.5 * (1.0 + erf(*v * FRAC_1_SQRT_2));
+            *o = *v * cdf;
+            *v = cdf + *v * INV_SQRT_2PI * exp(-0.5 * *v * *v);
+        }
+    }
+);
+
+vectorized!(
+    /// `d *= g` element-wise.
+    mul_in_place(d: &mut [f32], g: &[f32]) {
+        for (a, &b) in d.iter_mut().zip(g) {
+            *a *= b;
+        }
+    }
+);
+
+vectorized!(
     /// Mish, `x * tanh(softplus(x))`.
     mish(x: &[f32], y: &mut [f32]) {
         for (o, &v) in y.iter_mut().zip(x) {
@@ -270,6 +291,15 @@ mod tests {
                 "gelu'({v}) = {g}, want {want}"
             );
         }
+        // the fused forward gives the same activation and derivative
+        let (mut a, mut y2) = (x.clone(), vec![0f32; x.len()]);
+        super::gelu_keep_grad(&mut a, &mut y2);
+        let mut y1 = vec![0f32; x.len()];
+        super::gelu(&x, &mut y1);
+        let mut d1 = vec![1f32; x.len()];
+        super::gelu_backward(&x, &mut d1);
+        assert_eq!(y1, y2);
+        assert_eq!(d1, a);
         let mut d = vec![1f32; x.len()];
         super::silu_backward(&x, &mut d);
         for (&v, &g) in x.iter().zip(&d) {

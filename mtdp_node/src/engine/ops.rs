@@ -516,7 +516,8 @@ pub fn attention(
     let AttnShape { b, l, s, heads, e } = sh;
     p.resize(b * heads * l * s, 0.0);
     if (e / heads).is_multiple_of(16) {
-        attention_lanes(sh, q, qs, k, ks, v, vs, mask, p, drop, y);
+        scratch.resize((e / heads) * s.next_multiple_of(16), 0.0);
+        attention_lanes(sh, q, qs, k, ks, v, vs, mask, p, drop, y, scratch);
         return;
     }
     scratch.resize((e / heads) * s, 0.0);
@@ -547,19 +548,6 @@ fn hsum(a: [f32; 16]) -> f32 {
     (c[0] + c[2]) + (c[1] + c[3])
 }
 
-/// `q . k` over `d` (a multiple of 16) values from `qa` / `ka`.
-#[inline(always)]
-fn dot16(q: &[f32], qa: usize, k: &[f32], ka: usize, d: usize) -> f32 {
-    let mut acc = [0f32; 16];
-    for c in (0..d).step_by(16) {
-        let (x, y) = (lanes(q, qa + c), lanes(k, ka + c));
-        for t in 0..16 {
-            acc[t] += x[t] * y[t];
-        }
-    }
-    hsum(acc)
-}
-
 vectorized!(
     /// [`attention`] for head widths that are multiples of 16: dot products and weighted
     /// sums over 16-lane register accumulators.
@@ -575,31 +563,50 @@ vectorized!(
         mask: Option<&[f32]>,
         p: &mut [f32],
         drop: Option<&[f32]>,
-        y: &mut [f32]
+        y: &mut [f32],
+        kt: &mut [f32]
     ) {
         let AttnShape { b, l, s, heads, e } = sh;
         let d = e / heads;
         let scale = 1.0 / (d as f32).sqrt();
+        // keys transposed per head, (d, sp), zero past s: the scores of 16 keys at a time
+        // are then 16-lane multiply-adds over d
+        let sp = s.next_multiple_of(16);
+        kt.iter_mut().for_each(|x| *x = 0.0);
         for bi in 0..b {
             for h in 0..heads {
+                for j in 0..s {
+                    let kr = &k[(bi * s + j) * ks + h * d..][..d];
+                    for (c, &x) in kr.iter().enumerate() {
+                        kt[c * sp + j] = x * scale;
+                    }
+                }
                 for i in 0..l {
                     let qa = (bi * l + i) * qs + h * d;
+                    let qr = &q[qa..qa + d];
                     let pr = &mut p[((bi * heads + h) * l + i) * s..][..s];
-                    let mut mx = f32::NEG_INFINITY;
-                    for (j, o) in pr.iter_mut().enumerate() {
-                        let mut sc = dot16(q, qa, k, (bi * s + j) * ks + h * d, d) * scale;
-                        if let Some(m) = mask {
-                            sc += m[i * s + j];
+                    for j0 in (0..s).step_by(16) {
+                        let mut acc = [0f32; 16];
+                        for (c, &qc) in qr.iter().enumerate() {
+                            let x = lanes(kt, c * sp + j0);
+                            for t in 0..16 {
+                                acc[t] += qc * x[t];
+                            }
                         }
-                        *o = sc;
-                        mx = mx.max(sc);
+                        for (o, &a) in pr[j0..].iter_mut().zip(&acc) {
+                            *o = a;
+                        }
                     }
-                    let mut sum = 0f32;
+                    if let Some(m) = mask {
+                        for (o, &a) in pr.iter_mut().zip(&m[i * s..(i + 1) * s]) {
+                            *o += a;
+                        }
+                    }
+                    let mx = pr.iter().fold(f32::NEG_INFINITY, |a, &x| a.max(x));
                     for x in pr.iter_mut() {
                         *x = super::math::exp(*x - mx);
-                        sum += *x;
                     }
-                    let inv = 1.0 / sum;
+                    let inv = 1.0 / lsum(pr);
                     pr.iter_mut().for_each(|x| *x *= inv);
                     let dr = drop.map(|m| &m[((bi * heads + h) * l + i) * s..][..s]);
                     let ya = (bi * l + i) * e + h * d;
@@ -717,7 +724,7 @@ pub fn attention_backward(
 ) {
     let d = sh.e / sh.heads;
     if d.is_multiple_of(16) {
-        scratch.resize(2 * sh.l * sh.s, 0.0);
+        scratch.resize(2 * sh.l * sh.s + d * sh.s.next_multiple_of(16), 0.0);
         attention_backward_lanes(sh, q, qs, k, ks, v, vs, p, drop, dy, dq, dkv, scratch);
         return;
     }
@@ -748,20 +755,44 @@ vectorized!(
         let AttnShape { b, l, s, heads, e } = sh;
         let d = e / heads;
         let scale = 1.0 / (d as f32).sqrt();
-        let (dsm, pdm) = scratch.split_at_mut(l * s);
+        let (dsm, rest) = scratch.split_at_mut(l * s);
+        let (pdm, vt) = rest.split_at_mut(l * s);
+        // values transposed per head, (d, sp), zero past s (as the keys in the forward)
+        let sp = s.next_multiple_of(16);
+        vt.iter_mut().for_each(|x| *x = 0.0);
         for bi in 0..b {
             for h in 0..heads {
+                for j in 0..s {
+                    let vr = &v[(bi * s + j) * vs + h * d..][..d];
+                    for (c, &x) in vr.iter().enumerate() {
+                        vt[c * sp + j] = x;
+                    }
+                }
                 for i in 0..l {
                     let base = ((bi * heads + h) * l + i) * s;
                     let pr = &p[base..base + s];
                     let dr = drop.map(|m| &m[base..base + s]);
                     let dya = (bi * l + i) * e + h * d;
+                    let dyr = &dy[dya..dya + d];
                     let dsr = &mut dsm[i * s..(i + 1) * s];
                     let pdr = &mut pdm[i * s..(i + 1) * s];
+                    // d(P after dropout)[j] = dy . v_j, 16 keys at a time
+                    for j0 in (0..s).step_by(16) {
+                        let mut acc = [0f32; 16];
+                        for (c, &g) in dyr.iter().enumerate() {
+                            let x = lanes(vt, c * sp + j0);
+                            for t in 0..16 {
+                                acc[t] += g * x[t];
+                            }
+                        }
+                        for (o, &a) in dsr[j0..].iter_mut().zip(&acc) {
+                            *o = a;
+                        }
+                    }
                     let mut dot = 0f32;
                     for j in 0..s {
                         let keep = dr.map_or(1.0, |m| m[j]);
-                        let g = dot16(dy, dya, v, (bi * s + j) * vs + h * d, d) * keep;
+                        let g = dsr[j] * keep;
                         dsr[j] = g;
                         pdr[j] = pr[j] * keep;
                         dot += g * pr[j];

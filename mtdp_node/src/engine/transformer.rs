@@ -11,6 +11,7 @@
 use std::ops::Range;
 
 use super::gemm::Isa;
+use super::math;
 use super::ops::{self, AttnShape, Dense, MaskRng, Norm, NormTape};
 use super::params::Layout;
 use crate::model::mtdp::Variant;
@@ -151,7 +152,8 @@ struct SubTape {
     p: Vec<f32>,
     pdrop: Vec<f32>,
     y: Vec<f32>,
-    /// FFN: pre-activation, activation (after dropout), dropout mask.
+    /// FFN: GELU's derivative at the pre-activation, the activation (after dropout), the
+    /// dropout mask.
     a1: Vec<f32>,
     g: Vec<f32>,
     gdrop: Vec<f32>,
@@ -893,7 +895,8 @@ impl TransformerNet {
                     sized(&mut st.a1, rows * 4 * n);
                     sized(&mut st.g, rows * 4 * n);
                     l1.forward(isa, p, &st.hin, rows, &mut st.a1);
-                    ops::gelu(&st.a1, &mut st.g);
+                    // a1 becomes gelu'(pre-activation), all the backward needs of it
+                    math::gelu_keep_grad(&mut st.a1, &mut st.g);
                     if let Some(r) = rng.as_deref_mut().filter(|_| pd > 0.0) {
                         r.fill(&mut st.gdrop, rows * 4 * n, pd);
                         ops::apply_mask(&mut st.g, &st.gdrop);
@@ -1267,7 +1270,7 @@ impl TransformerNet {
                     if train_drop {
                         ops::apply_mask(&mut t.dbig, &st.gdrop);
                     }
-                    ops::gelu_backward(&st.a1, &mut t.dbig);
+                    math::mul_in_place(&mut t.dbig, &st.a1);
                     l1.backward(isa, p, &st.hin, &t.dbig, rows, Some(&mut t.dhin), false, g);
                 }
             }
