@@ -273,7 +273,7 @@ for k in keys:
           f" {num(fs, 9)} {num(bs, 10)} {num(os_ / fs if os_ and fs else None, 6, 2)}"
           f" {num(os_ / bs if os_ and bs else None, 6, 2)} {num(g, 8, 0)} {amx}")
 print("ours = the engine (fas[t] / ref[erence]), precision and GEMM ISA our run resolved (its state metadata)\n"
-      "sps = batch / median step time (forward + backward + AdamW + EMA, data loading excluded); ours e2e = mtdp\n"
+      "sps = batch / median step time (forward + backward + AdamW + EMA; ours also gathers and normalizes the batch in it, torch uses ready tensors); ours e2e = mtdp\n"
       "train's own mean incl. data loading; x f32 / x bf16 = ours / torch f32 and ours / torch bf16 autocast (> 1: ours\n"
       "is faster); GFLOP/s = ours' achieved rate (the `gflops` of its row, from MTDP_PROFILE; '-' where it prints none);\n"
       "AMX % = that rate / the row's peak (`peak_gflops`, else threads x one core's AMX bf16 peak)")

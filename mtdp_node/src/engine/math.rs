@@ -70,6 +70,8 @@ macro_rules! vectorized {
             fn body($($arg: $ty),*) $body
             #[cfg(target_arch = "x86_64")]
             {
+                // `wide` / `mid` are unsafe only for their target features: they are called
+                // below only where `level()` found those features on this CPU.
                 #[target_feature(enable = "avx512f,avx2,fma")]
                 #[allow(clippy::too_many_arguments)]
                 unsafe fn wide($($arg: $ty),*) { body($($arg),*) }
