@@ -601,6 +601,37 @@ impl Run<'_> {
         }
         Ok(Some(total / n.max(1) as f64))
     }
+
+    /// Validates (see [`Self::validate`]), logs the row of `epoch` and keeps `best` up to date.
+    fn validate_and_log(
+        &mut self,
+        val: &SequenceDataset,
+        epoch: u64,
+        log: &mut CsvLog,
+        val_pts: &mut Series,
+        t0: Instant,
+    ) -> Result<()> {
+        let Some(v) = self.validate(val)? else {
+            return Ok(());
+        };
+        val_pts.push((self.step, v));
+        log.row(&[
+            self.step.to_string(),
+            epoch.to_string(),
+            String::new(),
+            String::new(),
+            String::new(),
+            String::new(),
+            format!("{v:.6}"),
+            String::new(),
+            format!("{:.1}", t0.elapsed().as_secs_f64()),
+        ]);
+        if self.best_val.map(|b| v < b).unwrap_or(true) {
+            self.best_val = Some(v);
+            self.save_policy("best.safetensors", &[("train.val_loss", v.to_string())])?;
+        }
+        Ok(())
+    }
 }
 
 /// The workers a saved run continues with: the ones it started with, so that resuming
@@ -850,24 +881,7 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         run.batch_in_epoch = 0;
         let e = run.epoch;
         if e.is_multiple_of(cfg.val_every_epochs) || e == cfg.num_epochs {
-            if let Some(v) = run.validate(&data.val)? {
-                val_pts.push((run.step, v));
-                log.row(&[
-                    run.step.to_string(),
-                    (e - 1).to_string(),
-                    String::new(),
-                    String::new(),
-                    String::new(),
-                    String::new(),
-                    format!("{v:.6}"),
-                    String::new(),
-                    format!("{:.1}", t0.elapsed().as_secs_f64()),
-                ]);
-                if run.best_val.map(|b| v < b).unwrap_or(true) {
-                    run.best_val = Some(v);
-                    run.save_policy("best.safetensors", &[("train.val_loss", v.to_string())])?;
-                }
-            }
+            run.validate_and_log(&data.val, e - 1, &mut log, &mut val_pts, t0)?;
         }
         if e.is_multiple_of(cfg.checkpoint_every_epochs) {
             run.save_policy(&format!("epoch_{e:04}.safetensors"), &[])?;
@@ -879,24 +893,8 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     // a run stopped by max_steps inside an epoch ends with a validation of where it stopped
     // (a Ctrl-C stop does not wait for one)
     if stopped && run.batch_in_epoch > 0 && run.step >= max_steps && !stop_requested() {
-        if let Some(v) = run.validate(&data.val)? {
-            val_pts.push((run.step, v));
-            log.row(&[
-                run.step.to_string(),
-                run.epoch.to_string(),
-                String::new(),
-                String::new(),
-                String::new(),
-                String::new(),
-                format!("{v:.6}"),
-                String::new(),
-                format!("{:.1}", t0.elapsed().as_secs_f64()),
-            ]);
-            if run.best_val.map(|b| v < b).unwrap_or(true) {
-                run.best_val = Some(v);
-                run.save_policy("best.safetensors", &[("train.val_loss", v.to_string())])?;
-            }
-        }
+        let epoch = run.epoch;
+        run.validate_and_log(&data.val, epoch, &mut log, &mut val_pts, t0)?;
     }
     run.save_policy("latest.safetensors", &[])?;
     run.save_state()?;
