@@ -364,7 +364,30 @@ fn cond_path(
     })
 }
 
+/// A fresh dropout mask of `n` values in `buf` while training with `p > 0`, else none.
+fn drop_mask<'a>(
+    rng: Option<&mut MaskRng>,
+    buf: &'a mut Vec<f32>,
+    n: usize,
+    p: f64,
+) -> Option<&'a [f32]> {
+    let r = rng.filter(|_| p > 0.0)?;
+    r.fill(buf, n, p);
+    Some(&buf[..])
+}
+
 impl TransformerNet {
+    /// The attention shape of `b` samples, `l` query and `s` key tokens of this network.
+    fn attn_shape(&self, b: usize, l: usize, s: usize) -> AttnShape {
+        AttnShape {
+            b,
+            l,
+            s,
+            heads: self.dims.heads,
+            e: self.dims.n,
+        }
+    }
+
     /// The network of `cfg` over the parameters of `layout` (names `model.*`), or `None` for a
     /// family that is not a transformer.
     pub fn new(cfg: &ModelConfig, layout: &Layout) -> Result<Option<Self>> {
@@ -809,20 +832,9 @@ impl TransformerNet {
                 } => {
                     sized(&mut st.qkv, rows * 3 * n);
                     in_proj.forward(isa, p, &st.hin, rows, &mut st.qkv);
-                    let sh = AttnShape {
-                        b,
-                        l,
-                        s: l,
-                        heads: d.heads,
-                        e: n,
-                    };
-                    let drop = match rng.as_deref_mut().filter(|_| pd > 0.0) {
-                        Some(r) => {
-                            r.fill(&mut st.pdrop, b * d.heads * l * l, pd);
-                            Some(&st.pdrop[..])
-                        }
-                        None => None,
-                    };
+                    let sh = self.attn_shape(b, l, l);
+                    let drop =
+                        drop_mask(rng.as_deref_mut(), &mut st.pdrop, b * d.heads * l * l, pd);
                     sized(&mut st.y, rows * n);
                     let mask = if *causal {
                         self.causal.as_deref()
@@ -855,20 +867,9 @@ impl TransformerNet {
                     q.forward(isa, p, &st.hin, rows, &mut st.qkv);
                     sized(&mut st.kv, b * s * 2 * n);
                     kv.forward(isa, p, memory, b * s, &mut st.kv);
-                    let sh = AttnShape {
-                        b,
-                        l,
-                        s,
-                        heads: d.heads,
-                        e: n,
-                    };
-                    let drop = match rng.as_deref_mut().filter(|_| pd > 0.0) {
-                        Some(r) => {
-                            r.fill(&mut st.pdrop, b * d.heads * l * s, pd);
-                            Some(&st.pdrop[..])
-                        }
-                        None => None,
-                    };
+                    let sh = self.attn_shape(b, l, s);
+                    let drop =
+                        drop_mask(rng.as_deref_mut(), &mut st.pdrop, b * d.heads * l * s, pd);
                     sized(&mut st.y, rows * n);
                     let mask = if *masked {
                         self.memory_mask.as_deref()
@@ -1197,13 +1198,7 @@ impl TransformerNet {
                     out_proj.backward(isa, p, &st.y, &t.dh, rows, Some(&mut t.dy), false, g);
                     sized(&mut t.dq, rows * n);
                     zeroed(&mut t.dkv, rows * 2 * n);
-                    let sh = AttnShape {
-                        b,
-                        l,
-                        s: l,
-                        heads: d.heads,
-                        e: n,
-                    };
+                    let sh = self.attn_shape(b, l, l);
                     let drop = train_drop.then_some(&st.pdrop[..]);
                     ops::attention_backward(
                         sh,
@@ -1238,13 +1233,7 @@ impl TransformerNet {
                     out_proj.backward(isa, p, &st.y, &t.dh, rows, Some(&mut t.dy), false, g);
                     sized(&mut t.dbig, rows * n);
                     zeroed(&mut t.dkv, b * s * 2 * n);
-                    let sh = AttnShape {
-                        b,
-                        l,
-                        s,
-                        heads: d.heads,
-                        e: n,
-                    };
+                    let sh = self.attn_shape(b, l, s);
                     let drop = train_drop.then_some(&st.pdrop[..]);
                     ops::attention_backward(
                         sh,
