@@ -244,6 +244,53 @@ fn training_shapes_match_the_reference() {
     }
 }
 
+/// Every path gives the same bits wherever `C` lies: `C +=` over several K chunks with `C` at
+/// each offset within a cache line (the AMX path moves aligned blocks of `C` with the tiles
+/// and edge blocks through a buffer; both must add in one order). A resumed training run
+/// equals an uninterrupted one only if this holds, since buffers move between runs.
+#[test]
+fn results_do_not_depend_on_where_c_lies() {
+    let (m, n, k, ldc) = (48, 80, 600, 96);
+    let a: Vec<f32> = (0..m * k).map(|i| val(5, i)).collect();
+    let b: Vec<f32> = (0..k * n).map(|i| val(6, i)).collect();
+    let c0: Vec<f32> = (0..m * ldc).map(|i| val(7, i)).collect();
+    for isa in Isa::available() {
+        let run = |off: usize| {
+            let mut buf = vec![0f32; off + m * ldc];
+            buf[off..].copy_from_slice(&c0);
+            gemm(
+                isa,
+                Trans::N,
+                Trans::N,
+                m,
+                n,
+                k,
+                &a,
+                k,
+                &b,
+                n,
+                &mut buf[off..],
+                ldc,
+                true,
+            );
+            buf[off..].to_vec()
+        };
+        let base = run(0);
+        for off in 1..16 {
+            let got = run(off);
+            let same = got
+                .iter()
+                .zip(&base)
+                .all(|(x, y)| x.to_bits() == y.to_bits());
+            assert!(
+                same,
+                "[{}]: C at offset {off} gives other bits than at 0",
+                isa.name()
+            );
+        }
+    }
+}
+
 #[test]
 fn k_zero_clears_or_keeps_c() {
     for isa in Isa::available() {

@@ -127,6 +127,7 @@ fn engine_grads(
     c: &Case,
     cfg: &PolicyConfig,
     isa: Isa,
+    off: usize,
 ) -> (Vec<f32>, BTreeMap<String, Vec<f32>>, Vec<f32>) {
     let shapes: Vec<(String, Vec<usize>)> = c
         .vars
@@ -135,29 +136,36 @@ fn engine_grads(
         .collect();
     let layout = Layout::new(shapes.iter().map(|(k, s)| (k.as_str(), s.as_slice())));
     let net = TransformerNet::new(&cfg.model, &layout).unwrap().unwrap();
-    let mut p = vec![0f32; layout.len()];
+    // every buffer `off` floats past an allocation's start: the results must not depend on
+    // where the buffers lie
+    let shifted = |v: Vec<f32>| [vec![0f32; off], v].concat();
+    let mut pbuf = shifted(vec![0f32; layout.len()]);
+    let p = &mut pbuf[off..];
     for s in layout.slots() {
         p[s.range.clone()].copy_from_slice(&values(c.vars[&s.name].as_tensor()));
     }
+    let p = &pbuf[off..];
     let (sample, t, cond, target) = (
-        values(&c.sample),
-        values(&c.t),
-        values(c.cond.as_tensor()),
+        shifted(values(&c.sample)),
+        shifted(values(&c.t)),
+        shifted(values(c.cond.as_tensor())),
         values(&c.target),
     );
+    let (sample, t, cond) = (&sample[off..], &t[off..], &cond[off..]);
     let b = c.sample.dim(0).unwrap();
     let input = Input {
         b,
-        sample: &sample,
-        t: &t,
-        cond: Some(&cond),
+        sample,
+        t,
+        cond: Some(cond),
     };
     let mut tape = Tape::default();
-    let mut g = vec![0f32; layout.len()];
+    let mut gbuf = shifted(vec![0f32; layout.len()]);
+    let g = &mut gbuf[off..];
     // twice: the second pass reuses the tape's buffers and must give the same result
     for _ in 0..2 {
         g.iter_mut().for_each(|v| *v = 0.0);
-        net.forward(isa, &p, &input, &mut tape, None).unwrap();
+        net.forward(isa, p, &input, &mut tape, None).unwrap();
         let n = tape.pred.len() as f32;
         let dpred: Vec<f32> = tape
             .pred
@@ -165,7 +173,7 @@ fn engine_grads(
             .zip(&target)
             .map(|(p, y)| 2.0 * (p - y) / n)
             .collect();
-        net.backward(isa, &p, &input, &dpred, &mut g, &mut tape, true)
+        net.backward(isa, p, &input, &dpred, g, &mut tape, true)
             .unwrap();
     }
     let grads = layout
@@ -203,7 +211,7 @@ fn engine_gradients_match_candle_autograd_for_every_transformer_family() {
                 Precision::F32 => 1e-4,
                 Precision::Bf16 => BF16_TOL,
             };
-            let (got_pred, got, got_dcond) = engine_grads(&c, &cfg, isa);
+            let (got_pred, got, got_dcond) = engine_grads(&c, &cfg, isa, 0);
             let e = rel(&got_pred, &want_pred);
             assert!(e <= tol, "{name} [{}]: forward off by {e}", isa.name());
             let mut worst = (0f32, String::new());
@@ -231,6 +239,43 @@ fn engine_gradients_match_candle_autograd_for_every_transformer_family() {
                 worst.0,
                 worst.1
             );
+        }
+    }
+}
+
+/// The engine's results are bit for bit the same wherever its buffers lie and on whichever
+/// thread it runs: a resumed training run equals an uninterrupted one only if they are.
+#[test]
+fn engine_results_do_not_depend_on_buffer_placement_or_thread() {
+    for (name, cfg) in configs() {
+        let c = case(&cfg, 3, 11);
+        for isa in Isa::available() {
+            let base = engine_grads(&c, &cfg, isa, 0);
+            for off in 1..17 {
+                let got = if off % 2 == 0 {
+                    engine_grads(&c, &cfg, isa, off)
+                } else {
+                    std::thread::scope(|s| s.spawn(|| engine_grads(&c, &cfg, isa, off)).join())
+                        .unwrap()
+                };
+                assert!(
+                    got.0 == base.0,
+                    "{name} [{}]: forward differs at offset {off}",
+                    isa.name()
+                );
+                for (k, v) in &base.1 {
+                    assert!(
+                        got.1[k] == *v,
+                        "{name} [{}]: gradient of {k} differs at offset {off}",
+                        isa.name()
+                    );
+                }
+                assert!(
+                    got.2 == base.2,
+                    "{name} [{}]: d(cond) differs at offset {off}",
+                    isa.name()
+                );
+            }
         }
     }
 }

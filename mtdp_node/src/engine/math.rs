@@ -195,27 +195,72 @@ vectorized!(
 );
 
 /// Makes this thread flush denormal results to zero and read denormal inputs as zero (the
-/// SSE / AVX control register's FTZ and DAZ bits). A training step meets values near 1e-38
-/// (attention tails, gradients of saturated activations) whose every operation would
-/// otherwise cost a microcode assist of ~100 cycles; their contribution is below f32's
-/// resolution of the sums they enter. No-op off x86-64.
-pub fn flush_denormals() {
+/// SSE / AVX control register's FTZ and DAZ bits) until the returned guard is dropped, which
+/// restores the thread's previous mode (a caller's own float code is not changed behind its
+/// back). A training step meets values near 1e-38 (attention tails, gradients of saturated
+/// activations) whose every operation would otherwise cost a microcode assist of ~100
+/// cycles; their contribution is below f32's resolution of the sums they enter. No-op off
+/// x86-64.
+#[must_use = "the mode holds only while the guard lives"]
+pub fn flush_denormals() -> DenormalsFlushed {
+    let saved = mxcsr();
     #[cfg(target_arch = "x86_64")]
-    {
-        let mut csr: u32 = 0;
-        // SAFETY: stmxcsr / ldmxcsr read and write this thread's MXCSR through a valid
-        // pointer to a local; setting FTZ (bit 15) and DAZ (bit 6) changes only how this
-        // thread rounds denormals. SSE is part of the x86-64 baseline.
-        unsafe {
-            std::arch::asm!("stmxcsr [{p}]", p = in(reg) &mut csr, options(nostack));
-            csr |= (1 << 15) | (1 << 6);
-            std::arch::asm!("ldmxcsr [{p}]", p = in(reg) &csr, options(nostack, readonly));
-        }
+    set_mxcsr(saved | (1 << 15) | (1 << 6));
+    DenormalsFlushed { saved }
+}
+
+/// Restores the float mode [`flush_denormals`] changed, when dropped.
+pub struct DenormalsFlushed {
+    saved: u32,
+}
+
+impl Drop for DenormalsFlushed {
+    fn drop(&mut self) {
+        #[cfg(target_arch = "x86_64")]
+        set_mxcsr(self.saved);
+    }
+}
+
+/// This thread's MXCSR (0 off x86-64).
+fn mxcsr() -> u32 {
+    #[allow(unused_mut)]
+    let mut csr: u32 = 0;
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: stmxcsr writes 4 bytes through a valid pointer to a local. SSE is part of the
+    // x86-64 baseline.
+    unsafe {
+        std::arch::asm!("stmxcsr [{p}]", p = in(reg) &mut csr, options(nostack));
+    }
+    csr
+}
+
+#[cfg(target_arch = "x86_64")]
+fn set_mxcsr(csr: u32) {
+    // SAFETY: ldmxcsr reads 4 bytes through a valid pointer to a local; the values written
+    // here are ones read from MXCSR with only the FTZ / DAZ bits changed, so no reserved bit
+    // is set and only this thread's rounding of denormals changes.
+    unsafe {
+        std::arch::asm!("ldmxcsr [{p}]", p = in(reg) &csr, options(nostack, readonly));
     }
 }
 
 #[cfg(test)]
 mod tests {
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn denormals_flush_only_while_the_guard_lives() {
+        let half = |x: f32| std::hint::black_box(x) * std::hint::black_box(0.5f32);
+        assert!(half(f32::MIN_POSITIVE) > 0.0);
+        {
+            let _g = super::flush_denormals();
+            assert_eq!(half(f32::MIN_POSITIVE), 0.0);
+        }
+        assert!(
+            half(f32::MIN_POSITIVE) > 0.0,
+            "the thread's float mode was not restored"
+        );
+    }
+
     #[test]
     fn exp_and_erf_match_f64() {
         let mut worst = (0f64, 0f64);

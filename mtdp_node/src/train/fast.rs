@@ -155,7 +155,7 @@ impl FastBackend {
         let make = &make;
 
         let run = move |k: usize, w: &mut Worker| {
-            crate::engine::math::flush_denormals();
+            let _ftz = crate::engine::math::flush_denormals();
             let d = make(k)?;
             shard(net, params, isa, vision, &d, w)
         };
@@ -201,6 +201,8 @@ impl FastBackend {
 
     /// AdamW and the EMA update; returns (gradient norm, EMA decay).
     pub fn apply(&mut self, lr: f64) -> Result<(f64, f64)> {
+        // Adam's second moments of tiny gradients are denormal
+        let _ftz = crate::engine::math::flush_denormals();
         let norm = self.opt.step(&mut self.params, &self.grads, lr)?;
         let decay = self.ema.update(&self.params);
         self.sync_vision()?;

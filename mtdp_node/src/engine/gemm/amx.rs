@@ -332,15 +332,15 @@ const KC_TILES: usize = 8;
 /// Row tiles of an A block times its K tiles, at most (24 KiB of bf16).
 const A_BLOCK_TILES: usize = 24;
 
-/// Adds (if `acc`) or copies rows `0..rows`, columns `0..cols` of a result block (row stride
-/// 32 f32) at `src` into `C` at `dst` (row stride `ldc`).
+/// Copies rows `0..rows`, columns `0..cols` of a result block (row stride 32 f32) at `src`
+/// into `C` at `dst` (row stride `ldc`).
 ///
 /// # Safety
-/// `src` readable for `rows` rows of `cols` at stride 32; `dst` readable and writable for
-/// `rows` rows of `cols` values at row stride `ldc`; cols <= 32.
+/// `src` readable for `rows` rows of `cols` at stride 32; `dst` writable for `rows` rows of
+/// `cols` values at row stride `ldc`; cols <= 32.
 #[inline]
 #[target_feature(enable = "avx512f")]
-unsafe fn flush(src: *const f32, dst: *mut f32, ldc: usize, rows: usize, cols: usize, acc: bool) {
+unsafe fn flush(src: *const f32, dst: *mut f32, ldc: usize, rows: usize, cols: usize) {
     use std::arch::x86_64::*;
     let m0 = mask16(cols);
     let m1 = mask16(cols.saturating_sub(16));
@@ -348,14 +348,37 @@ unsafe fn flush(src: *const f32, dst: *mut f32, ldc: usize, rows: usize, cols: u
         // SAFETY: row r < rows of both blocks; the masks keep the columns below `cols`.
         unsafe {
             let (s, d) = (src.add(32 * r), dst.add(r * ldc));
-            let mut v0 = _mm512_maskz_loadu_ps(m0, s);
-            let mut v1 = _mm512_maskz_loadu_ps(m1, s.wrapping_add(16));
-            if acc {
-                v0 = _mm512_add_ps(v0, _mm512_maskz_loadu_ps(m0, d));
-                v1 = _mm512_add_ps(v1, _mm512_maskz_loadu_ps(m1, d.wrapping_add(16)));
-            }
-            _mm512_mask_storeu_ps(d, m0, v0);
+            _mm512_mask_storeu_ps(d, m0, _mm512_maskz_loadu_ps(m0, s));
+            let v1 = _mm512_maskz_loadu_ps(m1, s.wrapping_add(16));
             _mm512_mask_storeu_ps(d.wrapping_add(16), m1, v1);
+        }
+    }
+}
+
+/// The inverse of [`flush`]: rows `0..rows` of the result block at `dst` (row stride 32) get
+/// `C`'s columns `0..cols` (row stride `ldc`, at `src`) from column `off`, zero elsewhere.
+/// An edge block then starts from `C` in the tiles exactly like a block the tiles load from
+/// `C` directly: every sum is formed in one order wherever `C` lies in memory.
+///
+/// # Safety
+/// `src` readable for `rows` rows of `cols` values at row stride `ldc`; `dst` writable for
+/// `rows` rows of 32; off + cols <= 32.
+#[inline]
+#[target_feature(enable = "avx512f")]
+unsafe fn fill(src: *const f32, dst: *mut f32, ldc: usize, rows: usize, cols: usize, off: usize) {
+    use std::arch::x86_64::*;
+    let m0 = mask16(cols);
+    let m1 = mask16(cols.saturating_sub(16));
+    for r in 0..rows {
+        // SAFETY: row r < rows of both blocks; the masks keep the reads below `cols` and the
+        // writes below off + cols <= 32.
+        unsafe {
+            let (s, d) = (src.add(r * ldc), dst.add(32 * r));
+            _mm512_storeu_ps(d, _mm512_setzero_ps());
+            _mm512_storeu_ps(d.add(16), _mm512_setzero_ps());
+            _mm512_mask_storeu_ps(d.add(off), m0, _mm512_maskz_loadu_ps(m0, s));
+            let v1 = _mm512_maskz_loadu_ps(m1, s.wrapping_add(16));
+            _mm512_mask_storeu_ps(d.add(off).wrapping_add(16), m1, v1);
         }
     }
 }
@@ -463,6 +486,11 @@ pub(super) unsafe fn gemm(s: &Shape, a: &[f32], b: &[f32], c: &mut [f32]) {
                     let direct = line_rows && rows == 16 * mt && cols == 16 * nt;
                     // SAFETY: (i0, j0) is inside C: i0 < m, j0 < n.
                     let cb = unsafe { cp.add(i0 * s.ldc + j0) };
+                    if load && !direct {
+                        // SAFETY: rows i0 .. i0 + rows <= m and columns j0 .. j0 + cols <= n
+                        // of C; `out` has 32 rows of 32 and col_off + cols <= 32.
+                        unsafe { fill(cb, out, s.ldc, rows, cols, col_off) };
+                    }
                     let blk = Block {
                         a0: cur.wrapping_add(t * kn * TILE),
                         a1: cur.wrapping_add((t + 1) * kn * TILE),
@@ -471,7 +499,7 @@ pub(super) unsafe fn gemm(s: &Shape, a: &[f32], b: &[f32], c: &mut [f32]) {
                         kt: kn,
                         c: if direct { cb } else { out },
                         ldc: if direct { s.ldc * 4 } else { 32 * 4 },
-                        load: direct && load,
+                        load,
                     };
                     // SAFETY: tiles configured above; row tiles t (and t + 1 if mt == 2) of
                     // the block and pair tiles jb (and jb + 1 if nt == 2) were packed, kn K
@@ -488,7 +516,7 @@ pub(super) unsafe fn gemm(s: &Shape, a: &[f32], b: &[f32], c: &mut [f32]) {
                     if !direct {
                         // SAFETY: rows i0 .. i0 + rows <= m and columns j0 .. j0 + cols <= n
                         // of C; `out` holds the block, its column col_off first.
-                        unsafe { flush(out.add(col_off), cb, s.ldc, rows, cols, load) };
+                        unsafe { flush(out.add(col_off), cb, s.ldc, rows, cols) };
                     }
                     if let Some(f) = &following {
                         let upto = (packed + per_call).min(todo);
