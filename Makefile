@@ -18,6 +18,8 @@ DEMO_OUT ?= out/demo
 # simulator config of the bridge (default config/sim/$(TASK).yaml); the shipped Lift policy
 # sees 64x64 frames: make demo TASK=lift SIM_CONFIG=config/sim/lift_64.yaml
 SIM_CONFIG ?=
+# LOCKSTEP=1: simulated time, the simulator steps once each chunk is in (fast evaluations)
+LOCKSTEP ?=
 
 .PHONY: setup venv release demo test test-rust test-python lint bench clean
 
@@ -34,12 +36,13 @@ release:
 
 demo: setup
 	bash scripts/demo.sh --task $(TASK) --model $(MODEL) --obs $(OBS) --episodes $(EPISODES) --out $(DEMO_OUT) \
-	  $(if $(SIM_CONFIG),--sim-config $(SIM_CONFIG))
+	  $(if $(SIM_CONFIG),--sim-config $(SIM_CONFIG)) $(if $(LOCKSTEP),--lockstep)
 
 lint: venv
 	cargo fmt --all -- --check
 	cargo clippy --locked --workspace --all-targets -- -D warnings
 	$(PY) -m ruff check sim_bridge_py tests benches
+	cd sim_bridge_py && $(PY) -m mypy src
 
 test-rust: venv
 	cargo test --locked --workspace

@@ -2,17 +2,19 @@
 # The main job: simulated episodes driven by the Rust policy node over ROS 2 topics.
 #   scripts/demo.sh [--task pusht|lift|...] [--model mtdp|mtdp_i|dp_transformer|...] [--obs lowdim|image]
 #                   [--episodes N] [--params FILE] [--sim-config FILE] [--out DIR] [--seed S]
-#                   [--checkpoint F] [--sampler ddpm|ddim|dpmpp --steps N]
+#                   [--checkpoint F] [--sampler ddpm|ddim|dpmpp --steps N] [--lockstep]
 # --checkpoint / --sampler / --steps override the parameter file (`-p name:=value`).
 # Starts target/release/mtdp_node with config/pusht_<obs>_<model>.yaml (PushT; the image policies
 # see 64x64 frames, so --obs image defaults the bridge to config/sim/pusht_64.yaml) or
 # config/robosuite_<task>_<model>.yaml (robosuite tasks) on loopback DDS with a fresh
 # ROS_DOMAIN_ID, runs the simulator bridge (config/sim/<task>.yaml unless --sim-config) for N
 # episodes, prints the results table and writes a rollout video of the first episode under --out.
+# --lockstep: the node on simulated time (use_sim_time:=true) and the bridge publishing /clock and
+# stepping only once each step's chunk is in: the schedule of real time, as fast as inference allows.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 task=pusht model=mtdp obs=lowdim episodes=3 out=out/demo params="" seed=100000
-checkpoint="" sampler="" steps="" sim_config=""
+checkpoint="" sampler="" steps="" sim_config="" lockstep=0
 while [ $# -gt 0 ]; do
   case "$1" in
     --task) task=$2; shift 2 ;;
@@ -26,6 +28,7 @@ while [ $# -gt 0 ]; do
     --checkpoint) checkpoint=$2; shift 2 ;;
     --sampler) sampler=$2; shift 2 ;;
     --steps) steps=$2; shift 2 ;;
+    --lockstep) lockstep=1; shift ;;
     *) echo "demo.sh: unknown option $1" >&2; exit 2 ;;
   esac
 done
@@ -57,6 +60,10 @@ overrides=()
 [ -z "$checkpoint" ] || overrides+=(-p "checkpoint:=$checkpoint")
 [ -z "$sampler" ] || overrides+=(-p "sampler:=$sampler")
 [ -z "$steps" ] || overrides+=(-p "num_inference_steps:=$steps")
+if [ "$lockstep" = 1 ]; then
+  overrides+=(-p "use_sim_time:=true")
+  sim_args+=(--lockstep)
+fi
 "$node" --ros-args --params-file "$params" "${overrides[@]}" > "$out/node.log" 2>&1 &
 node_pid=$!
 trap 'kill $node_pid 2>/dev/null || true; wait $node_pid 2>/dev/null || true' EXIT

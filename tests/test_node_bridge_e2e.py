@@ -4,7 +4,9 @@ ROS 2 over real loopback DDS.
 
 Two short PushT episodes per shipped PushT policy (keypoints; camera + agent_pos): the episode
 loop must complete, the reset service must answer, and action chunks must arrive at the control
-rate and be executed (none rejected).
+rate and be executed (none rejected). In lockstep (the node on `use_sim_time`, the bridge
+publishing `/clock` and stepping only once the step's chunk is in), every step from the second
+on executes a chunk's action.
 """
 
 from __future__ import annotations
@@ -16,7 +18,9 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -35,17 +39,17 @@ def _domain_id() -> int:
     return 150 + (os.getpid() * 13) % 80
 
 
-@pytest.fixture(params=sorted(POLICIES))
-def node(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[tuple[dict[str, str], list[str]]]:
-    """A running node for one shipped policy: (environment of its DDS domain, the bridge's config args)."""
-    params, sim_config = POLICIES[request.param]
+@contextmanager
+def running_node(params: str, tmp_path: Path, *extra: str) -> Iterator[dict[str, str]]:
+    """The node on `params` (+ `-p` overrides `extra`) in a domain of its own; yields its environment."""
     if not NODE.exists():
         pytest.fail(f"{NODE} is missing: run `make setup` (or set MTDP_NODE_BIN)")
     env = dict(os.environ, ROS_DOMAIN_ID=str(_domain_id()), ROS_LOCALHOST_ONLY="1")
     log_path = tmp_path / "node.log"
     with open(log_path, "w") as log:
         proc = subprocess.Popen(
-            [str(NODE), "--ros-args", "--params-file", params, "-p", "num_inference_steps:=10"],
+            [str(NODE), "--ros-args", "--params-file", params, "-p", "num_inference_steps:=10",
+             *[a for p in extra for a in ("-p", p)]],
             cwd=REPO,
             env=env,
             stdout=log,
@@ -53,29 +57,41 @@ def node(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[tuple[dict[
         )
         time.sleep(1.0)
         assert proc.poll() is None, log_path.read_text()
-        yield env, (["--config", sim_config] if sim_config else [])
-        proc.send_signal(signal.SIGINT)
         try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+            yield env
+        finally:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
 
 
-def test_two_pusht_episodes_through_the_node(node: tuple[dict[str, str], list[str]], tmp_path: Path) -> None:
-    env, sim_args = node
-    out = tmp_path / "run"
+@pytest.fixture(params=sorted(POLICIES))
+def node(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[tuple[dict[str, str], list[str]]]:
+    """A running node for one shipped policy: (environment of its DDS domain, the bridge's config args)."""
+    params, sim_config = POLICIES[request.param]
+    with running_node(params, tmp_path) as env:
+        yield env, (["--config", sim_config] if sim_config else [])
+
+
+def _run_bridge(env: dict[str, str], out: Path, *args: str) -> list[dict[str, Any]]:
     cmd = [
         sys.executable, "-m", "sim_bridge_py", "run", "--task", "pusht", "--episodes", "2",
-        "--max-steps", str(STEPS), "--out", str(out), "--wait-for-node", "60", *sim_args,
+        "--max-steps", str(STEPS), "--out", str(out), "--wait-for-node", "60", *args,
     ]
     res = subprocess.run(
         cmd, check=False, cwd=REPO, env=env, capture_output=True, text=True, timeout=300
     )
     assert res.returncode == 0, res.stdout + res.stderr
-    results = json.loads((out / "pusht_node_results.json").read_text())
-    episodes = results["episodes"]
+    episodes: list[dict[str, Any]] = json.loads((out / "pusht_node_results.json").read_text())["episodes"]
     assert len(episodes) == 2
-    for ep in episodes:
+    return episodes
+
+
+def test_two_pusht_episodes_through_the_node(node: tuple[dict[str, str], list[str]], tmp_path: Path) -> None:
+    env, sim_args = node
+    for ep in _run_bridge(env, tmp_path / "run", *sim_args):
         extra = ep["extra"]
         assert ep["steps"] == STEPS or ep["success"], ep
         assert extra["reset"] == "ok", ep
@@ -85,3 +101,17 @@ def test_two_pusht_episodes_through_the_node(node: tuple[dict[str, str], list[st
         assert extra["rejected"] == 0, ep
         assert extra["executed_points"] >= STEPS // 2, ep
         assert ep["held_steps"] <= STEPS // 2, ep
+
+
+def test_lockstep_on_sim_time_executes_a_chunk_at_every_step(tmp_path: Path) -> None:
+    with running_node(POLICIES["lowdim"][0], tmp_path, "use_sim_time:=true") as env:
+        episodes = _run_bridge(env, tmp_path / "run", "--lockstep", "--lockstep-timeout", "20")
+    for ep in episodes:
+        extra = ep["extra"]
+        assert extra["reset"] == "ok", ep
+        # the node's chunks are stamped on the bridge's /clock (wall-time stamps would be
+        # skipped or held), each one in time: no wait ran out, only step 0 (To = 2) is held
+        assert extra["lockstep_timeouts"] == 0, ep
+        assert ep["held_steps"] == 1, ep
+        assert extra["rejected"] == 0 and extra["stale_chunks"] == 0, ep
+        assert extra["executed_points"] == ep["steps"] - 1, ep

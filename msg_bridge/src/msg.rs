@@ -251,6 +251,19 @@ pub mod diagnostic_msgs {
     ros_type!(DiagnosticArray, "diagnostic_msgs", "DiagnosticArray");
 }
 
+/// rosgraph_msgs: the simulated clock (`/clock`, read when `use_sim_time` is true).
+pub mod rosgraph_msgs {
+    use super::builtin_interfaces::Time;
+    use super::*;
+
+    /// `rosgraph_msgs/Clock`: the current simulated time.
+    #[derive(Serialize, Deserialize, Clone, Copy, Debug, Default, PartialEq, Eq)]
+    pub struct Clock {
+        pub clock: Time,
+    }
+    ros_type!(Clock, "rosgraph_msgs", "Clock");
+}
+
 /// std_srvs: the `Trigger` service (the node's `~/reset`).
 pub mod std_srvs {
     use super::*;
@@ -402,6 +415,14 @@ mod tests {
             message: "ok".into(),
         });
         assert_eq!(r, vec![1, 0, 0, 0, 3, 0, 0, 0, b'o', b'k', 0]);
+        // rosgraph_msgs/Clock: sec (i32), nanosec (u32)
+        let c = roundtrip(&super::rosgraph_msgs::Clock {
+            clock: Time {
+                sec: 3,
+                nanosec: 500,
+            },
+        });
+        assert_eq!(c, vec![3, 0, 0, 0, 0xf4, 1, 0, 0]);
     }
 
     #[test]

@@ -2,6 +2,7 @@
 //!
 //! - [`args`]: the ROS command-line grammar and parameter files;
 //! - [`params`]: the parameter set (names are a contract), validation, declared values;
+//! - [`clock`]: system time or simulated time from `/clock` (`use_sim_time`);
 //! - [`obs_buffer`]: the last To observation steps, matched by stamp, staleness checks;
 //! - [`worker`]: the inference thread and its schedule, behind the [`worker::ChunkPredictor`]
 //!   trait;
@@ -9,6 +10,7 @@
 //! - [`node`]: DDS glue (subscriptions, publisher, `~/reset`, `/diagnostics`, rosout).
 
 pub mod args;
+pub mod clock;
 pub mod node;
 pub mod obs_buffer;
 pub mod params;

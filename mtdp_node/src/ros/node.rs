@@ -28,6 +28,7 @@ use msg_bridge::convert::{
 };
 use msg_bridge::msg::builtin_interfaces::Time;
 use msg_bridge::msg::diagnostic_msgs::{DiagnosticArray, DiagnosticStatus, KeyValue};
+use msg_bridge::msg::rosgraph_msgs::Clock;
 use msg_bridge::msg::sensor_msgs::{Image, JointState};
 use msg_bridge::msg::std_msgs::{Float32MultiArray, Header};
 use msg_bridge::msg::std_srvs::{TriggerRequest, TriggerResponse};
@@ -35,9 +36,10 @@ use msg_bridge::msg::trajectory_msgs::JointTrajectory;
 use msg_bridge::msg::RosType;
 
 use super::args::{resolve_name, RosArgs};
+use super::clock::{system_now_ns, NodeClock};
 use super::obs_buffer::{ObsBuffer, Sample};
 use super::params::{NodeParams, ProprioType, Reliability, TopicQos};
-use super::worker::{self, now_ns, quantile, ChunkPredictor, Schedule, Shared, WindowLayout};
+use super::worker::{self, quantile, ChunkPredictor, Schedule, Shared, WindowLayout};
 
 /// What the node needs to know about the checkpoint's observation and action.
 #[derive(Clone, Debug)]
@@ -154,7 +156,7 @@ impl RateLimitedLog {
     }
 }
 
-/// Per-source rejection counters and the last reason.
+/// Per-source rejection counters and the last reason (with its wall time).
 #[derive(Default)]
 struct Rejects {
     counts: Vec<AtomicU64>,
@@ -170,7 +172,7 @@ impl Rejects {
     }
     fn add(&self, i: usize, why: String) {
         self.counts[i].fetch_add(1, Ordering::Relaxed);
-        self.last.lock()[i] = Some((now_ns(), why));
+        self.last.lock()[i] = Some((system_now_ns(), why));
     }
 }
 
@@ -181,6 +183,7 @@ fn stamp_ns(h: &Header) -> i64 {
 /// A running node; dropping it does not stop it, call [`RunningNode::shutdown`].
 pub struct RunningNode {
     pub shared: Arc<Shared>,
+    pub clock: Arc<NodeClock>,
     pub fqn: String,
     node: Arc<Mutex<Node>>,
 }
@@ -264,22 +267,40 @@ pub fn start(
         params.obs_max_age_s,
     ));
     let rejects = Arc::new(Rejects::new(n_sources));
+    let clock = Arc::new(if params.use_sim_time {
+        NodeClock::simulated()
+    } else {
+        NodeClock::system()
+    });
+    if params.use_sim_time {
+        // rclcpp's ClockQoS: best effort (matches reliable and best-effort publishers), last 1
+        let c = clock.clone();
+        let q = TopicQos {
+            reliability: Reliability::BestEffort,
+            depth: 1,
+        };
+        spawn_subscription::<Clock, _>(&mut node, &topic("/clock"), q, move |m| {
+            c.set(Time::as_nanos(&m.clock))
+        })?;
+    }
     let mut source_names: Vec<String> = Vec::new();
 
     // cameras
     for (i, ((cam, h, w), t)) in layout.cameras.iter().zip(&params.image_topics).enumerate() {
         let t = topic(t);
         source_names.push(t.clone());
-        let (sh, rj, lg, (h, w), cam) = (
+        let (sh, rj, lg, (h, w), cam, ck) = (
             shared.clone(),
             rejects.clone(),
             log.clone(),
             (*h, *w),
             cam.clone(),
+            clock.clone(),
         );
         let tname = t.clone();
         spawn_subscription::<Image, _>(&mut node, &t, params.image_qos, move |m| {
-            let recv = now_ns();
+            // under sim time before the first /clock: received "at" its own stamp
+            let recv = ck.now_ns().unwrap_or_else(|| stamp_ns(&m.header));
             let res = image_to_chw(&m, h, w)
                 .map_err(|e| e.to_string())
                 .and_then(|img| {
@@ -321,10 +342,11 @@ pub fn start(
             layout.low_dim,
             params.proprio_joint_names.clone(),
         );
+        let (ck, ck2) = (clock.clone(), clock.clone());
         let tname = t.clone();
         let push = move |res: Result<(i64, Vec<f32>), String>| {
-            let recv = now_ns();
             let res = res.and_then(|(stamp, v)| {
+                let recv = ck.now_ns().unwrap_or(stamp);
                 sh.buffer
                     .lock()
                     .push(
@@ -372,8 +394,13 @@ pub fn start(
                     move |m| {
                         push(
                             lowdim_from_multiarray(&m, dim)
-                                .map(|v| (now_ns(), v))
-                                .map_err(|e| e.to_string()),
+                                .map_err(|e| e.to_string())
+                                .and_then(|v| match ck2.now_ns() {
+                                    Some(t) => Ok((t, v)),
+                                    None => Err("no /clock message yet (use_sim_time is true; \
+                                                 a Float32MultiArray has no stamp of its own)"
+                                        .to_string()),
+                                }),
                         )
                     },
                 )?
@@ -456,7 +483,7 @@ pub fn start(
         let names = params.action_joint_names.clone();
         let (rate, frame) = (params.control_rate_hz, params.action_frame_id.clone());
         let lg = log.clone();
-        let sh = shared.clone();
+        let (sh, ck) = (shared.clone(), clock.clone());
         let publish = Box::new(move |c: &worker::Chunk| -> anyhow::Result<()> {
             let traj = chunk_to_trajectory(
                 &c.actions,
@@ -471,30 +498,27 @@ pub fn start(
         let on_error = Box::new(move |m: &str| lg.log(LogLevel::Error, "worker", m));
         std::thread::Builder::new()
             .name("inference".into())
-            .spawn(move || worker::run(sh, wl, sched, predictor, publish, on_error))?;
+            .spawn(move || worker::run(sh, ck, wl, sched, predictor, publish, on_error))?;
     }
 
     // diagnostics
     {
-        let (sh, rj, fqn2) = (shared.clone(), rejects.clone(), fqn.clone());
-        let period = Duration::from_secs_f64(params.diagnostics_period_s);
-        let max_age = params.obs_max_age_s;
+        let mut d = Diagnostics {
+            shared: shared.clone(),
+            clock: clock.clone(),
+            rejects: rejects.clone(),
+            sources: source_names,
+            fqn: fqn.clone(),
+            max_age: params.obs_max_age_s,
+            period: Duration::from_secs_f64(params.diagnostics_period_s),
+            prev_overruns: 0,
+        };
         std::thread::Builder::new()
             .name("diagnostics".into())
             .spawn(move || {
-                let mut prev_overruns = 0;
-                while !sh.shutdown.load(Ordering::Relaxed) {
-                    std::thread::sleep(period);
-                    let msg = diagnostics(
-                        &sh,
-                        &rj,
-                        &source_names,
-                        &fqn2,
-                        max_age,
-                        &mut prev_overruns,
-                        period,
-                    );
-                    if let Err(e) = diag_pub.publish(msg) {
+                while !d.shared.shutdown.load(Ordering::Relaxed) {
+                    std::thread::sleep(d.period);
+                    if let Err(e) = diag_pub.publish(d.report()) {
                         tracing::warn!("diagnostics: {e:?}");
                     }
                 }
@@ -517,115 +541,137 @@ pub fn start(
     );
     Ok(RunningNode {
         shared,
+        clock,
         fqn,
         node: Arc::new(Mutex::new(node)),
     })
 }
 
-fn diagnostics(
-    sh: &Shared,
-    rj: &Rejects,
-    sources: &[String],
-    fqn: &str,
+/// What `/diagnostics` reports on, and the overrun count of the last report.
+struct Diagnostics {
+    shared: Arc<Shared>,
+    clock: Arc<NodeClock>,
+    rejects: Arc<Rejects>,
+    /// Topic of each observation source.
+    sources: Vec<String>,
+    fqn: String,
     max_age: f64,
-    prev_overruns: &mut u64,
     period: Duration,
-) -> DiagnosticArray {
-    let now = now_ns();
-    let st = sh.stats.lock().clone();
-    let recv = sh.buffer.lock().last_receive_ns();
-    let mut values = Vec::new();
-    let mut kv = |k: &str, v: String| {
-        values.push(KeyValue {
-            key: k.into(),
-            value: v,
-        })
-    };
-    let ms = |v: Option<f64>| {
-        v.map(|x| format!("{:.2}", x * 1e3))
-            .unwrap_or_else(|| "nan".into())
-    };
-    kv(
-        "inference_latency_p50_ms",
-        ms(quantile(&st.inference_s, 0.5)),
-    );
-    kv(
-        "inference_latency_p99_ms",
-        ms(quantile(&st.inference_s, 0.99)),
-    );
-    kv(
-        "obs_to_chunk_latency_p50_ms",
-        ms(quantile(&st.obs_to_chunk_s, 0.5)),
-    );
-    kv(
-        "obs_to_chunk_latency_p99_ms",
-        ms(quantile(&st.obs_to_chunk_s, 0.99)),
-    );
-    kv("chunks_published", st.chunks.to_string());
-    kv("overruns", st.overruns.to_string());
-    kv("starved", st.starved.to_string());
-    kv(
-        "predict_errors",
-        (st.predict_errors + st.bad_outputs).to_string(),
-    );
-    let mut level = DiagnosticStatus::OK;
-    let mut message = "running".to_string();
-    let mut rejected_total = 0;
-    let mut recent_errors = Vec::new();
-    let last = rj.last.lock().clone();
-    for (i, s) in sources.iter().enumerate() {
-        let n = rj.counts[i].load(Ordering::Relaxed);
-        rejected_total += n;
-        kv(&format!("rejected[{s}]"), n.to_string());
-        let age = recv[i].map(|r| (now - r) as f64 * 1e-9);
+    prev_overruns: u64,
+}
+
+impl Diagnostics {
+    fn report(&mut self) -> DiagnosticArray {
+        let (sh, rj, sources, fqn) = (&self.shared, &self.rejects, &self.sources, &self.fqn);
+        let (clock, max_age, period) = (&self.clock, self.max_age, self.period);
+        let prev_overruns = &mut self.prev_overruns;
+        let wall = system_now_ns();
+        let now = clock.now_ns();
+        let st = sh.stats.lock().clone();
+        let recv = sh.buffer.lock().last_receive_ns();
+        let mut values = Vec::new();
+        let mut kv = |k: &str, v: String| {
+            values.push(KeyValue {
+                key: k.into(),
+                value: v,
+            })
+        };
+        let ms = |v: Option<f64>| {
+            v.map(|x| format!("{:.2}", x * 1e3))
+                .unwrap_or_else(|| "nan".into())
+        };
         kv(
-            &format!("obs_age_s[{s}]"),
-            age.map(|a| format!("{a:.3}"))
-                .unwrap_or_else(|| "never".into()),
+            "inference_latency_p50_ms",
+            ms(quantile(&st.inference_s, 0.5)),
         );
-        if let Some((t, why)) = &last[i] {
-            kv(&format!("last_rejection[{s}]"), why.clone());
-            if (now - t) as f64 * 1e-9 <= period.as_secs_f64() * 1.5 {
-                recent_errors.push(format!("{s}: {why}"));
+        kv(
+            "inference_latency_p99_ms",
+            ms(quantile(&st.inference_s, 0.99)),
+        );
+        kv(
+            "obs_to_chunk_latency_p50_ms",
+            ms(quantile(&st.obs_to_chunk_s, 0.5)),
+        );
+        kv(
+            "obs_to_chunk_latency_p99_ms",
+            ms(quantile(&st.obs_to_chunk_s, 0.99)),
+        );
+        kv("chunks_published", st.chunks.to_string());
+        kv("overruns", st.overruns.to_string());
+        kv("starved", st.starved.to_string());
+        kv(
+            "predict_errors",
+            (st.predict_errors + st.bad_outputs).to_string(),
+        );
+        let mut level = DiagnosticStatus::OK;
+        let mut message = "running".to_string();
+        let mut rejected_total = 0;
+        let mut recent_errors = Vec::new();
+        let last = rj.last.lock().clone();
+        for (i, s) in sources.iter().enumerate() {
+            let n = rj.counts[i].load(Ordering::Relaxed);
+            rejected_total += n;
+            kv(&format!("rejected[{s}]"), n.to_string());
+            let age = now.zip(recv[i]).map(|(n, r)| (n - r) as f64 * 1e-9);
+            kv(
+                &format!("obs_age_s[{s}]"),
+                age.map(|a| format!("{a:.3}"))
+                    .unwrap_or_else(|| "never".into()),
+            );
+            if let Some((t, why)) = &last[i] {
+                kv(&format!("last_rejection[{s}]"), why.clone());
+                if (wall - t) as f64 * 1e-9 <= period.as_secs_f64() * 1.5 {
+                    recent_errors.push(format!("{s}: {why}"));
+                }
+            }
+            if age.is_some_and(|a| a > max_age) {
+                level = level.max(DiagnosticStatus::WARN);
+                recent_errors.push(format!("{s}: no message for {:.2} s", age.unwrap_or(0.0)));
             }
         }
-        if age.is_some_and(|a| a > max_age) {
-            level = level.max(DiagnosticStatus::WARN);
-            recent_errors.push(format!("{s}: no message for {:.2} s", age.unwrap_or(0.0)));
+        kv("rejected_total", rejected_total.to_string());
+        if clock.is_simulated() {
+            kv(
+                "sim_time_s",
+                now.map_or_else(|| "none".into(), |t| format!("{:.3}", t as f64 * 1e-9)),
+            );
+            if now.is_none() {
+                level = level.max(DiagnosticStatus::WARN);
+                message = "use_sim_time is true and no /clock message has arrived".into();
+            }
         }
-    }
-    kv("rejected_total", rejected_total.to_string());
-    if let Some(nr) = &st.not_ready {
-        kv("waiting", nr.to_string());
-        level = level.max(DiagnosticStatus::WARN);
-        message = nr.to_string();
-    }
-    if st.overruns > *prev_overruns {
-        level = level.max(DiagnosticStatus::WARN);
-        message = format!(
-            "{} overrun(s) in the last period",
-            st.overruns - *prev_overruns
-        );
-    }
-    *prev_overruns = st.overruns;
-    if !recent_errors.is_empty() {
-        level = DiagnosticStatus::ERROR;
-        message = recent_errors.join("; ");
-    }
-    if let Some(e) = &st.last_error {
-        kv("last_error", e.clone());
-    }
-    DiagnosticArray {
-        header: Header {
-            stamp: Time::from_nanos(now),
-            frame_id: String::new(),
-        },
-        status: vec![DiagnosticStatus {
-            level,
-            name: format!("{}: policy", fqn.trim_start_matches('/')),
-            message,
-            hardware_id: String::new(),
-            values,
-        }],
+        if let Some(nr) = &st.not_ready {
+            kv("waiting", nr.to_string());
+            level = level.max(DiagnosticStatus::WARN);
+            message = nr.to_string();
+        }
+        if st.overruns > *prev_overruns {
+            level = level.max(DiagnosticStatus::WARN);
+            message = format!(
+                "{} overrun(s) in the last period",
+                st.overruns - *prev_overruns
+            );
+        }
+        *prev_overruns = st.overruns;
+        if !recent_errors.is_empty() {
+            level = DiagnosticStatus::ERROR;
+            message = recent_errors.join("; ");
+        }
+        if let Some(e) = &st.last_error {
+            kv("last_error", e.clone());
+        }
+        DiagnosticArray {
+            header: Header {
+                stamp: Time::from_nanos(now.unwrap_or(wall)),
+                frame_id: String::new(),
+            },
+            status: vec![DiagnosticStatus {
+                level,
+                name: format!("{}: policy", fqn.trim_start_matches('/')),
+                message,
+                hardware_id: String::new(),
+                values,
+            }],
+        }
     }
 }

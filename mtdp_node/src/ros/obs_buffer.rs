@@ -121,10 +121,18 @@ impl ObsBuffer {
 
     /// The `To` newest complete steps at time `now_ns`.
     pub fn window(&self, now_ns: i64) -> Result<Window, NotReady> {
+        self.window_until(now_ns, i64::MAX)
+    }
+
+    /// [`Self::window`] from the samples stamped at or before `cutoff_ns` only: what was there
+    /// at `cutoff_ns` (under sim time the clock can jump past the moment a chunk was due to
+    /// start; the chunk still sees what real time would have shown it).
+    pub fn window_until(&self, now_ns: i64, cutoff_ns: i64) -> Result<Window, NotReady> {
         // (anchor stamp, newest receive time, one sample per source)
         type Step = (i64, i64, Vec<Arc<Vec<f32>>>);
         let mut steps: Vec<Step> = Vec::with_capacity(self.n_steps);
-        for a in self.sources[self.anchor].iter().rev() {
+        let anchors = self.sources[self.anchor].iter().rev();
+        for a in anchors.filter(|a| a.stamp_ns <= cutoff_ns) {
             let mut step = Vec::with_capacity(self.sources.len());
             let mut recv = a.recv_ns;
             for (i, q) in self.sources.iter().enumerate() {
@@ -134,6 +142,7 @@ impl ObsBuffer {
                 }
                 let best = q
                     .iter()
+                    .filter(|s| s.stamp_ns <= cutoff_ns)
                     .filter(|s| (s.stamp_ns - a.stamp_ns).abs() <= self.tol_ns)
                     .min_by_key(|s| (s.stamp_ns - a.stamp_ns).abs());
                 match best {
@@ -249,6 +258,16 @@ mod tests {
             vec![vec![1.0], vec![3.0]]
         );
         assert!(matches!(b.window(800 * MS), Err(NotReady::Stale { .. })));
+        b.push(0, s(300, 3.5)).unwrap();
+        // what was there at 250 ms: the 300 ms sample is left out
+        assert_eq!(
+            vals(&b.window_until(300 * MS, 250 * MS).unwrap()),
+            vec![vec![1.0], vec![3.0]]
+        );
+        assert_eq!(
+            vals(&b.window_until(300 * MS, 300 * MS).unwrap()),
+            vec![vec![3.0], vec![3.5]]
+        );
         b.push(0, s(900, 4.0)).unwrap();
         assert!(matches!(b.window(900 * MS), Err(NotReady::Gap { .. })));
         let g = b.generation();

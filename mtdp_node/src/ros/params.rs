@@ -114,6 +114,8 @@ pub struct NodeParams {
     /// Keep the candle copy of the network beside the fast copy (default false: the node
     /// predicts at batch 1 only, so the weights are held once).
     pub keep_reference_network: bool,
+    /// Read every time from `/clock` (rosgraph_msgs/Clock) instead of the system clock.
+    pub use_sim_time: bool,
 }
 
 /// Names of all parameters, for warnings about unknown ones.
@@ -156,6 +158,13 @@ impl Reader<'_> {
             None => Ok(None),
             Some(RawValue::String(s)) => Ok(Some(s.clone())),
             Some(v) => Err(perr(name, format!("expected a string, got {v:?}"))),
+        }
+    }
+    fn boolean(&self, name: &str) -> Result<Option<bool>, ParamError> {
+        match self.0.get(name) {
+            None => Ok(None),
+            Some(RawValue::Bool(b)) => Ok(Some(*b)),
+            Some(v) => Err(perr(name, format!("expected true or false, got {v:?}"))),
         }
     }
     fn float(&self, name: &str) -> Result<Option<f64>, ParamError> {
@@ -319,20 +328,13 @@ impl NodeParams {
         if threads == Some(0) {
             return Err(perr("threads", "must be at least 1"));
         }
-        let keep_reference_network = match raw.get("keep_reference_network") {
-            None => false,
-            Some(RawValue::Bool(b)) => *b,
-            Some(v) => {
-                return Err(perr(
-                    "keep_reference_network",
-                    format!("expected true or false, got {v:?}"),
-                ))
-            }
-        };
+        let keep_reference_network = r.boolean("keep_reference_network")?.unwrap_or(false);
+        let use_sim_time = r.boolean("use_sim_time")?.unwrap_or(false);
         Ok(Self {
             weights,
             threads,
             keep_reference_network,
+            use_sim_time,
             reset_service_mapping,
             checkpoint,
             sampler,
@@ -456,6 +458,7 @@ impl NodeParams {
                 "keep_reference_network",
                 P::Boolean(self.keep_reference_network),
             ),
+            ("use_sim_time", P::Boolean(self.use_sim_time)),
             ("control_rate_hz", P::Double(self.control_rate_hz)),
             (
                 "n_action_steps",
@@ -555,6 +558,7 @@ mod tests {
             ("weights", RawValue::String("f8".into())),
             ("threads", RawValue::Int(0)),
             ("keep_reference_network", RawValue::String("yes".into())),
+            ("use_sim_time", RawValue::Int(1)),
         ] {
             let mut m = base.clone();
             m.insert(k.into(), v);

@@ -9,6 +9,11 @@
 //! first action is due exactly then. A chunk finishing after that is an *overrun* (counted,
 //! its stamp is its publish time). When observations are missing or stale the chain breaks
 //! and restarts from the next valid window.
+//!
+//! All of it runs on the node's [`NodeClock`]. Under sim time a chained chunk sees the
+//! observations stamped up to the moment real time would have started it (its start time, or
+//! the previous chunk's publication if later), however far the clock has jumped since: a
+//! lockstep simulator gets the schedule of real time.
 
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -17,6 +22,7 @@ use std::time::Duration;
 
 use parking_lot::{Condvar, Mutex};
 
+use super::clock::NodeClock;
 use super::obs_buffer::{NotReady, ObsBuffer, Window};
 
 /// The observation window in the policy's layout (flat `f32`, batch 1).
@@ -79,7 +85,8 @@ pub struct Stats {
     pub bad_outputs: u64,
     /// Inference latencies (s), last 256.
     pub inference_s: VecDeque<f64>,
-    /// Newest observation received -> chunk published (s), last 256.
+    /// Newest observation received -> chunk published (s, on the node's clock: sim time
+    /// under `use_sim_time`), last 256.
     pub obs_to_chunk_s: VecDeque<f64>,
     pub not_ready: Option<NotReady>,
     pub last_error: Option<String>,
@@ -122,14 +129,6 @@ impl Shared {
     }
 }
 
-/// Nanoseconds since the Unix epoch (the clock of the header stamps).
-pub fn now_ns() -> i64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos() as i64)
-        .unwrap_or(0)
-}
-
 /// The schedule parameters.
 #[derive(Clone, Debug)]
 pub struct Schedule {
@@ -141,9 +140,11 @@ pub struct Schedule {
 /// Publishes a chunk (the DDS side).
 pub type PublishFn = Box<dyn FnMut(&Chunk) -> anyhow::Result<()> + Send>;
 
-/// Runs the worker loop until `shared.shutdown` is set.
+/// Runs the worker loop until `shared.shutdown` is set. Every time it reads (observation
+/// ages, boundaries, stamps) is on `clock`; inference latencies are wall time.
 pub fn run(
     shared: Arc<Shared>,
+    clock: Arc<NodeClock>,
     layout: WindowLayout,
     sched: Schedule,
     mut predictor: Box<dyn ChunkPredictor>,
@@ -154,8 +155,24 @@ pub fn run(
     let mut boundary: Option<i64> = None; // when the current chunk runs out
     let mut generation = shared.buffer.lock().generation();
     let mut seq = 0u64;
+    // when the last chunk was published
+    let mut free_at = i64::MIN;
     while !shared.shutdown.load(Ordering::Relaxed) {
-        let now = now_ns();
+        // under sim time, the observations there at the moment the chunk was due to start
+        let mut cutoff = i64::MAX;
+        let Some(now) = clock.now_ns() else {
+            // sim time before the first /clock
+            clock.wait_until(i64::MIN, Duration::from_millis(20));
+            continue;
+        };
+        {
+            // a reset (new episode) ends the chain at once, not at its next boundary
+            let g = shared.buffer.lock().generation();
+            if g != generation {
+                generation = g;
+                boundary = None;
+            }
+        }
         if let Some(b) = boundary {
             let est = {
                 let st = shared.stats.lock();
@@ -164,9 +181,12 @@ pub fn run(
             let lead = (est * 1.5 * 1e9) as i64 + 10_000_000;
             let start_at = b - lead;
             if now < start_at {
-                let wait = Duration::from_nanos((start_at - now).min(20_000_000) as u64);
-                std::thread::sleep(wait);
+                clock.wait_until(start_at, Duration::from_millis(20));
                 continue;
+            }
+            if clock.is_simulated() {
+                // real time would start at start_at, or when the last chunk was out if later
+                cutoff = start_at.max(free_at);
             }
         }
         let window = {
@@ -175,7 +195,7 @@ pub fn run(
                 generation = buf.generation();
                 boundary = None;
             }
-            match buf.window(now) {
+            match buf.window_until(now, cutoff) {
                 Ok(w) => w,
                 Err(nr) => {
                     if boundary.is_some_and(|b| now > b) {
@@ -190,12 +210,12 @@ pub fn run(
         };
         shared.stats.lock().not_ready = None;
         let obs = layout.assemble(&window);
-        let t0 = now_ns();
+        let t0 = std::time::Instant::now();
         let result = predictor.predict(&obs, sched.seed.wrapping_add(seq));
-        let t1 = now_ns();
+        let t1 = clock.now_ns().unwrap_or(now);
         {
             let mut st = shared.stats.lock();
-            push_bounded(&mut st.inference_s, (t1 - t0) as f64 * 1e-9);
+            push_bounded(&mut st.inference_s, t0.elapsed().as_secs_f64());
         }
         if shared.buffer.lock().generation() != window.generation {
             continue; // reset while predicting: this chunk belongs to the previous episode
@@ -243,7 +263,8 @@ pub fn run(
         if let Err(e) = publish(&chunk) {
             on_error(&format!("cannot publish the chunk: {e:#}"));
         }
-        let done = now_ns();
+        let done = clock.now_ns().unwrap_or(t1);
+        free_at = done;
         let mut st = shared.stats.lock();
         st.chunks += 1;
         push_bounded(
@@ -256,6 +277,7 @@ pub fn run(
 
 #[cfg(test)]
 mod tests {
+    use super::super::clock::system_now_ns as now_ns;
     use super::super::obs_buffer::Sample;
     use super::*;
 
@@ -298,6 +320,7 @@ mod tests {
         let worker = std::thread::spawn(move || {
             run(
                 s2,
+                Arc::new(NodeClock::system()),
                 WindowLayout {
                     n_cameras: 0,
                     has_low_dim: true,
@@ -357,5 +380,92 @@ mod tests {
         let (chunks, stats) = run_for(60, 2);
         assert!(chunks.len() >= 4);
         assert!(stats.overruns as usize >= chunks.len() - 2, "{stats:?}");
+    }
+
+    /// Under sim time a lockstep simulator (it steps only when it holds an action for the
+    /// step) gets contiguous chunks, each stamped on its boundary, however slow inference is
+    /// against the control period: the schedule of real time, without its overruns.
+    #[test]
+    fn sim_time_lockstep_has_no_overruns() {
+        let (ta, period) = (2usize, 20_000_000i64);
+        let shared = Shared::new(ObsBuffer::new(1, 0, 2, 0.005, 0.5));
+        let clock = Arc::new(NodeClock::simulated());
+        let out = Arc::new(Mutex::new(Vec::<Chunk>::new()));
+        let (s2, c2, o2) = (shared.clone(), clock.clone(), out.clone());
+        let worker = std::thread::spawn(move || {
+            run(
+                s2,
+                c2,
+                WindowLayout {
+                    n_cameras: 0,
+                    has_low_dim: true,
+                },
+                Schedule {
+                    ta,
+                    period_ns: period,
+                    seed: 0,
+                },
+                // inference 3 control periods long (in wall time)
+                Box::new(Summer {
+                    sleep: Duration::from_millis(60),
+                    ta,
+                }),
+                Box::new(move |c| {
+                    o2.lock().push(c.clone());
+                    Ok(())
+                }),
+                Box::new(|_| {}),
+            )
+        });
+        let covered = |t: i64| {
+            out.lock()
+                .iter()
+                .any(|c| c.stamp_ns <= t && t < c.stamp_ns + ta as i64 * period)
+        };
+        let t0 = 1_000_000_000i64;
+        let mut waited_out = 0;
+        for k in 0..16i64 {
+            let t = t0 + k * period;
+            clock.set(t);
+            shared
+                .buffer
+                .lock()
+                .push(
+                    0,
+                    Sample {
+                        stamp_ns: t,
+                        recv_ns: t,
+                        data: Arc::new(vec![k as f32]),
+                    },
+                )
+                .unwrap();
+            shared.wake.notify_all();
+            // from the second step on (To = 2), step only with an action for this step
+            let deadline = std::time::Instant::now() + Duration::from_secs(5);
+            while k >= 1 && !covered(t) {
+                if std::time::Instant::now() > deadline {
+                    waited_out += 1;
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        }
+        shared.shutdown.store(true, Ordering::Relaxed);
+        worker.join().unwrap();
+        let chunks = out.lock().clone();
+        let stats = shared.stats.lock().clone();
+        assert_eq!(waited_out, 0, "the simulator waited in vain: {stats:?}");
+        assert_eq!(stats.overruns, 0, "{stats:?}");
+        assert!(chunks.len() >= 7, "{} chunks", chunks.len());
+        // the first chunk starts at the second step, every later one on its boundary
+        assert_eq!(chunks[0].stamp_ns, t0 + period);
+        assert!(chunks
+            .windows(2)
+            .all(|w| w[1].stamp_ns - w[0].stamp_ns == ta as i64 * period));
+        // inference (60 ms) outlasts a chunk (40 ms): as in real time, the next chunk starts
+        // at once, from the observations of that moment (never older ones)
+        assert!(chunks
+            .windows(2)
+            .all(|w| w[1].actions[0] >= w[0].actions[0]));
     }
 }

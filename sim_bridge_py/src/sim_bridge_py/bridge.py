@@ -74,11 +74,18 @@ class NodePolicy:
         clock: Clock,
         lockstep_timeout_s: float = 0.0,
         reset_service: bool = True,
+        lockstep_from_step: int = 0,
     ) -> None:
+        """`lockstep_timeout_s` > 0: from step `lockstep_from_step` of each episode on (the
+        policy's n_obs_steps - 1: the first step the node can compute a chunk at), wait up to
+        that long (wall time) for a chunk covering the step before stepping."""
         self.transport = transport
         self.cfg = cfg
         self.clock = clock
         self.lockstep_timeout_s = lockstep_timeout_s
+        self.lockstep_from_step = lockstep_from_step
+        self.step = 0
+        self.lockstep_timeouts = 0
         q = cfg.data["qos"]
         pub_qos = QosSpec(**q["publish"])
         topics = cfg.topics
@@ -114,16 +121,19 @@ class NodePolicy:
         # chunks still in flight from the previous episode are stamped before this one started
         self.min_stamp_ns = self.clock.now_ns() - self.clock.period_ns
         self.stale_chunks = 0
+        self.step = 0
+        self.lockstep_timeouts = 0
         self._stats0 = asdict(self.executor.stats)
 
     def publish(self, env: SimEnv, obs: Observation, stamp_ns: int) -> None:
-        if self.clock_pub is not None:
-            self.clock_pub.publish(stamp_ns)
         for cam, pub in self.image_pubs.items():
             pub.publish(ImageData(stamp_ns=stamp_ns, frame_id=cam, image=obs.images[cam]))
         self.state_pub.publish(
             JointStateData(stamp_ns=stamp_ns, names=env.state_names, position=np.asarray(obs.state, np.float64))
         )
+        # the clock last: a node woken by the new time finds this step's observations in
+        if self.clock_pub is not None:
+            self.clock_pub.publish(stamp_ns)
 
     def _drain(self) -> None:
         for msg in self.chunk_sub.take():
@@ -137,10 +147,15 @@ class NodePolicy:
     def act(self, env: SimEnv, obs: Observation, stamp_ns: int) -> np.ndarray | None:
         self.publish(env, obs, stamp_ns)
         self._drain()
-        if self.lockstep_timeout_s > 0 and not self.executor.has_action_at(stamp_ns):
+        wait = self.lockstep_timeout_s > 0 and self.step >= self.lockstep_from_step
+        self.step += 1
+        if wait and not self.executor.has_action_at(stamp_ns):
             deadline = time.monotonic() + self.lockstep_timeout_s
-            while time.monotonic() < deadline and not self.executor.has_action_at(stamp_ns):
-                time.sleep(0.001)
+            while not self.executor.has_action_at(stamp_ns):
+                if time.monotonic() >= deadline:
+                    self.lockstep_timeouts += 1
+                    break
+                time.sleep(0.0005)
                 self._drain()
         return self.executor.action_at(stamp_ns)
 
@@ -149,6 +164,8 @@ class NodePolicy:
         d = {k: s[k] - self._stats0[k] for k in s if isinstance(s[k], int)}
         d["reset"] = self.reset_results[-1] if self.reset_results else ""
         d["stale_chunks"] = self.stale_chunks
+        if self.lockstep_timeout_s > 0:
+            d["lockstep_timeouts"] = self.lockstep_timeouts
         return d
 
 

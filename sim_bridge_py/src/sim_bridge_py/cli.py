@@ -77,9 +77,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     env = make_env(cfg, images=True)
     transport = make_transport(args.transport)
     period_ns = int(round(1e9 / cfg.control_rate_hz))
-    clock = Clock(sim_time=args.sim_time, period_ns=period_ns)
-    policy = NodePolicy(transport, cfg, env, clock, lockstep_timeout_s=args.lockstep_timeout,
-                        reset_service=not args.no_reset)
+    sim_time, pace, timeout = args.sim_time, args.speed, args.lockstep_timeout
+    if args.lockstep:
+        # simulated time on /clock, no pacing, and wait for the chunk of every step
+        sim_time, pace, timeout = True, 0.0, timeout if timeout > 0 else 5.0
+    clock = Clock(sim_time=sim_time, period_ns=period_ns)
+    policy = NodePolicy(transport, cfg, env, clock, lockstep_timeout_s=timeout,
+                        reset_service=not args.no_reset, lockstep_from_step=max(args.obs_steps - 1, 0))
     log.info("transport %s; publishing %s + %s, listening on %s", transport.name,
              [cfg.image_topic(c) for c in env.camera_names], cfg.topics["state"], cfg.topics["action_chunk"])
     if args.wait_for_node > 0:
@@ -88,8 +92,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             time.sleep(0.05)
         log.info("action chunk writers matched: %d", policy.chunk_sub.matched_count())
     try:
-        return _evaluate(args, cfg, policy, env, clock, pace=args.speed,
-                         meta={"transport": transport.name, "sim_time": args.sim_time})
+        return _evaluate(args, cfg, policy, env, clock, pace=pace,
+                         meta={"transport": transport.name, "sim_time": sim_time, "lockstep": args.lockstep})
     finally:
         transport.close()
 
@@ -167,6 +171,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speed", type=float, default=1.0, help="real-time factor (0: as fast as possible)")
     p.add_argument("--lockstep-timeout", type=float, default=0.0,
                    help="wait up to this many seconds per step for a chunk covering the step (0: never wait)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="simulated time (publish /clock; run the node with use_sim_time:=true), no pacing, and "
+                        "step only once the chunk for the step is in (wait up to --lockstep-timeout, default 5 s): "
+                        "an evaluation as fast as inference allows, on the schedule of real time")
+    p.add_argument("--obs-steps", type=int, default=2,
+                   help="the policy's n_obs_steps: lockstep waits from step n_obs_steps - 1 of an episode on")
     p.add_argument("--wait-for-node", type=float, default=0.0, help="wait up to N s for a chunk writer first")
     p.add_argument("--no-reset", action="store_true", help="do not call the node's reset service")
     p.set_defaults(func=cmd_run)
