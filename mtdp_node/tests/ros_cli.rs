@@ -195,7 +195,8 @@ fn ros_cli_help_lists_every_parameter() {
     assert!(out.status.success());
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(text.contains("usage: mtdp_node --ros-args"), "{text}");
-    for name in mtdp::ros::params::NAMES {
-        assert!(text.contains(name), "--help does not list `{name}`");
+    for p in mtdp::ros::params::PARAMS {
+        assert!(text.contains(p.name), "--help does not list `{}`", p.name);
+        assert!(text.contains(p.doc), "--help does not explain `{}`", p.name);
     }
 }

@@ -3,13 +3,15 @@
 //! observations a chunk came from). The real policy runs in `ros_node.rs`.
 //!
 //! Covers: chunk shape / finiteness / timing / continuity, parameters read back through the
-//! rcl_interfaces services, `~/reset`, and bad input (wrong encoding, wrong size, NaN,
-//! out-of-order stamps, a topic that stops) with diagnostics and recovery.
+//! rcl_interfaces services, live parameter changes (accepted and refused), the safety limits
+//! (clamp and reject, counted in diagnostics), `~/reset`, and bad input (wrong encoding, wrong
+//! size, NaN, out-of-order stamps, a topic that stops) with diagnostics and recovery.
 
 mod ros_common;
 
 use std::time::{Duration, Instant};
 
+use mtdp::ros::args::RawValue;
 use ros2_client::ParameterValue;
 
 use msg_bridge::msg::diagnostic_msgs::{DiagnosticArray, DiagnosticStatus};
@@ -249,4 +251,123 @@ fn ros_loop_bad_input_is_rejected_and_reported() {
             "{what}: no recovery"
         );
     }
+}
+
+/// `ros2 param set` on the dynamic parameters takes effect at the next chunk; bad values and
+/// read-only parameters are refused with the reason and change nothing.
+#[test]
+fn ros_loop_live_parameters() {
+    use ParameterValue as P;
+    let domain = domain_for(3);
+    let _node = start_node(domain);
+    let mut peer = Peer::new(domain);
+    let chunks = peer.collect::<JointTrajectory>("/mtdp_node/action_chunk", reliable(10));
+    let feeder = Feeder::new(&mut peer);
+    feeder.run(0.0, 10, 80);
+    assert!(
+        chunks_after(&chunks, Instant::now() - Duration::from_secs(60))
+            .iter()
+            .all(|c| c.points.len() == TA)
+    );
+    let res = peer.set_parameters(
+        "/mtdp_node",
+        &[
+            ("n_action_steps", P::Integer(2)),
+            ("control_rate_hz", P::Double(20.0)),
+            ("n_action_steps", P::Integer(50)),
+            ("checkpoint", P::String("other.safetensors".into())),
+            ("sampler", P::String("euler".into())),
+        ],
+    );
+    assert!(res[0].0 && res[1].0, "{res:?}");
+    assert!(!res[2].0 && res[2].1.contains("exceeds"), "{res:?}");
+    assert!(!res[3].0 && res[3].1.contains("read-only"), "{res:?}");
+    assert!(!res[4].0 && res[4].1.contains("euler"), "{res:?}");
+    let t_set = Instant::now();
+    feeder.run(100.0, 10, 80);
+    // one chunk may have been started before the change
+    let after: Vec<_> = chunks_after(&chunks, t_set).into_iter().skip(1).collect();
+    assert!(after.len() >= 3, "{} chunks after the change", after.len());
+    for c in &after {
+        assert_eq!(c.points.len(), 2, "Ta not changed");
+        let dt = c.points[1].time_from_start.as_secs_f64();
+        assert!((dt - 0.05).abs() < 1e-9, "rate not changed: {dt}");
+    }
+    let vals = peer.get_parameters("/mtdp_node", &["n_action_steps", "sampler", "checkpoint"]);
+    assert_eq!(
+        vals,
+        vec![
+            P::Integer(2),
+            P::String("ddim".into()),
+            P::String("unused.safetensors".into())
+        ]
+    );
+}
+
+/// `action_max` clamps (counted in diagnostics); in reject mode a chunk outside the limits is
+/// never published.
+#[test]
+fn ros_loop_safety_limits() {
+    use ParameterValue as P;
+    let domain = domain_for(4);
+    // the proprio x lands in action_x; bound it at 5
+    let _node = start_node_with(
+        domain,
+        &[(
+            "action_max",
+            RawValue::Array(vec![RawValue::Double(5.0), RawValue::Double(10.0)]),
+        )],
+    );
+    let mut peer = Peer::new(domain);
+    let chunks = peer.collect::<JointTrajectory>("/mtdp_node/action_chunk", reliable(10));
+    let diags = peer.collect::<DiagnosticArray>("/diagnostics", reliable(10));
+    let feeder = Feeder::new(&mut peer);
+    let t0 = Instant::now();
+    feeder.run(3.0, 15, 80);
+    let got = chunks_after(&chunks, t0);
+    assert!(got.len() >= 3, "{} chunks", got.len());
+    assert!(got
+        .iter()
+        .all(|c| c.points.iter().all(|p| p.positions[0] <= 5.0)));
+    assert!(
+        got.iter().any(|c| c.points[0].positions[0] == 5.0),
+        "nothing reached the bound"
+    );
+    std::thread::sleep(Duration::from_millis(1100));
+    let d = last_diag(&diags).expect("diagnostics");
+    let clamped: u64 = d.status[0]
+        .value("limit_clamped_chunks")
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!(clamped > 0, "clamps not counted");
+    // reject: x beyond the bound gives no chunk at all
+    let res = peer.set_parameters(
+        "/mtdp_node",
+        &[("action_limit_mode", P::String("reject".into()))],
+    );
+    assert!(res[0].0, "{res:?}");
+    let t1 = Instant::now();
+    feeder.run(50.0, 12, 80);
+    let late = chunks_after(&chunks, t1 + Duration::from_millis(500));
+    assert!(
+        late.is_empty(),
+        "{} chunks outside the limits published",
+        late.len()
+    );
+    std::thread::sleep(Duration::from_millis(1100));
+    let d = last_diag(&diags).expect("diagnostics");
+    let rejected: u64 = d.status[0]
+        .value("limit_rejected_chunks")
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!(rejected > 0, "rejections not counted");
+    // back within the limits: chunks again
+    let t2 = Instant::now();
+    feeder.run(-20.0, 10, 80);
+    assert!(
+        !chunks_after(&chunks, t2).is_empty(),
+        "no chunk within the limits"
+    );
 }

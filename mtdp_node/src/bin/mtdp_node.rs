@@ -13,7 +13,7 @@ use mtdp::ros::args::parse_args;
 use mtdp::ros::node::{
     domain_id_from_env, localhost_only_from_env, make_context, start, ObsLayout,
 };
-use mtdp::ros::params::{NodeParams, NAMES};
+use mtdp::ros::params::{self, NodeParams};
 use mtdp::ros::policy_predictor::PolicyPredictor;
 
 fn config_error(msg: impl std::fmt::Display) -> ExitCode {
@@ -24,19 +24,25 @@ fn config_error(msg: impl std::fmt::Display) -> ExitCode {
 const USAGE: &str = "\
 usage: mtdp_node --ros-args --params-file config/<file>.yaml [-p name:=value] [-r __ns:=/ns]
                  [-r __node:=name] [-r /from:=/to]
+       mtdp_node --params-table   (the parameters as a Markdown table)
 environment: ROS_DOMAIN_ID (domain), ROS_LOCALHOST_ONLY=1 (loopback DDS), MTDP_LOG (log filter),
              MTDP_THREADS / MTDP_WEIGHTS (fast-path defaults), MTDP_FAST=0 (candle path)
 exit status: 2 with one line naming the bad argument, file or parameter; 1 other start-up failures";
 
 fn main() -> ExitCode {
+    if std::env::args().nth(1).as_deref() == Some("--params-table") {
+        // the README's parameter table
+        print!("{}", params::markdown_table());
+        return ExitCode::SUCCESS;
+    }
     if std::env::args()
         .skip(1)
         .take_while(|a| a != "--ros-args")
         .any(|a| a == "-h" || a == "--help")
     {
         println!(
-            "{USAGE}\nparameters (see config/*.yaml): {}",
-            NAMES.join(", ")
+            "{USAGE}\nparameters (config/*.yaml, -p name:=value; [dynamic]: ros2 param set):\n{}",
+            params::help_text()
         );
         return ExitCode::SUCCESS;
     }
@@ -58,7 +64,7 @@ fn main() -> ExitCode {
         Ok(r) => r,
         Err(e) => return config_error(e),
     };
-    for k in raw.keys().filter(|k| !NAMES.contains(&k.as_str())) {
+    for k in raw.keys().filter(|k| params::doc(k).is_none()) {
         tracing::warn!("ignoring unknown parameter `{k}`");
     }
     let mut params = match NodeParams::from_raw(&raw) {
@@ -105,12 +111,13 @@ fn main() -> ExitCode {
             return ExitCode::from(1);
         }
     };
-    let ta = params.n_action_steps.unwrap_or(cfg.n_action_steps);
-    let predictor = Box::new(PolicyPredictor::new(policy, sampler, ta));
+    let live = params.live(sampler);
+    let predictor = Box::new(PolicyPredictor::new(policy));
     let node = match start(
         &ctx,
         &ros,
         &params,
+        live,
         &ObsLayout::from_config(&cfg),
         predictor,
     ) {

@@ -38,8 +38,8 @@ use msg_bridge::msg::RosType;
 use super::args::{resolve_name, RosArgs};
 use super::clock::{system_now_ns, NodeClock};
 use super::obs_buffer::{ObsBuffer, Sample};
-use super::params::{NodeParams, ProprioType, Reliability, TopicQos};
-use super::worker::{self, quantile, ChunkPredictor, Schedule, Shared, WindowLayout};
+use super::params::{Bounds, Live, NodeParams, ProprioType, Reliability, TopicQos};
+use super::worker::{self, quantile, ChunkPredictor, Shared, WindowLayout};
 
 /// What the node needs to know about the checkpoint's observation and action.
 #[derive(Clone, Debug)]
@@ -49,6 +49,8 @@ pub struct ObsLayout {
     pub low_dim: usize,
     pub n_obs_steps: usize,
     pub action_dim: usize,
+    /// What the checkpoint allows the dynamic parameters.
+    pub bounds: Bounds,
 }
 
 impl ObsLayout {
@@ -63,7 +65,42 @@ impl ObsLayout {
             low_dim: cfg.obs.low_dim_total(),
             n_obs_steps: cfg.n_obs_steps,
             action_dim: cfg.action_dim,
+            bounds: Bounds::of(cfg),
         }
+    }
+}
+
+/// The node's answer to `set_parameters` (`ros2 param set`): a dynamic parameter goes to the
+/// [`Live`] values the next chunk reads, checked against the checkpoint; a read-only one is
+/// refused unless unchanged. Both the check and the change run through [`Live::set`].
+struct ParamGate {
+    shared: Arc<Shared>,
+    bounds: Bounds,
+    /// The node's current values (the declared ones, then every accepted change).
+    current: Mutex<HashMap<String, ros2_client::ParameterValue>>,
+}
+
+impl ParamGate {
+    fn unchanged(&self, name: &str, value: &ros2_client::ParameterValue) -> bool {
+        self.current.lock().get(name) == Some(value)
+    }
+
+    fn validate(&self, name: &str, value: &ros2_client::ParameterValue) -> Result<(), String> {
+        if self.unchanged(name, value) {
+            return Ok(());
+        }
+        let mut trial = self.shared.live.lock().clone();
+        trial.set(name, value, &self.bounds)
+    }
+
+    fn apply(&self, name: &str, value: &ros2_client::ParameterValue) -> Result<(), String> {
+        if self.unchanged(name, value) {
+            return Ok(());
+        }
+        self.shared.live.lock().set(name, value, &self.bounds)?;
+        self.current.lock().insert(name.to_string(), value.clone());
+        tracing::info!("parameter `{name}` set to {value:?}: in effect from the next chunk");
+        Ok(())
     }
 }
 
@@ -228,18 +265,49 @@ where
 
 /// Starts the node: DDS entities, subscription threads, the worker, diagnostics and the reset
 /// service. Returns at once.
+///
+/// `live`: the dynamic parameters' starting values ([`NodeParams::live`]).
 pub fn start(
     ctx: &Context,
     ros: &RosArgs,
     params: &NodeParams,
+    live: Live,
     layout: &ObsLayout,
     predictor: Box<dyn ChunkPredictor>,
 ) -> anyhow::Result<RunningNode> {
     let (name, ns) = ros.node_identity("mtdp_node");
+    let n_cams = layout.cameras.len();
+    let has_low = layout.low_dim > 0;
+    let n_sources = n_cams + usize::from(has_low);
+    let anchor = if has_low { n_cams } else { 0 };
+    let shared = Shared::new(
+        ObsBuffer::new(
+            n_sources,
+            anchor,
+            layout.n_obs_steps,
+            params.stamp_tolerance_s,
+            params.obs_max_age_s,
+        ),
+        live,
+    );
+    let declared = params.declared();
+    let gate = Arc::new(ParamGate {
+        shared: shared.clone(),
+        bounds: layout.bounds,
+        current: Mutex::new(
+            declared
+                .iter()
+                .map(|(k, v)| (k.to_string(), v.clone()))
+                .collect(),
+        ),
+    });
+    let (g1, g2) = (gate.clone(), gate);
     let mut opts = NodeOptions::new()
         .enable_rosout(true)
-        .start_parameter_services(true);
-    for (k, v) in params.declared() {
+        .start_parameter_services(true)
+        .parameter_validator(Box::new(move |n, v| g1.validate(n, v)))
+        .parameter_set_action(Box::new(move |n, v| g2.apply(n, v)));
+    for (k, v) in declared {
         opts = opts.declare_parameter(k, v);
     }
     let node_name =
@@ -255,17 +323,6 @@ pub fn start(
         last: Arc::default(),
     };
 
-    let n_cams = layout.cameras.len();
-    let has_low = layout.low_dim > 0;
-    let n_sources = n_cams + usize::from(has_low);
-    let anchor = if has_low { n_cams } else { 0 };
-    let shared = Shared::new(ObsBuffer::new(
-        n_sources,
-        anchor,
-        layout.n_obs_steps,
-        params.stamp_tolerance_s,
-        params.obs_max_age_s,
-    ));
     let rejects = Arc::new(Rejects::new(n_sources));
     let clock = Arc::new(if params.use_sim_time {
         NodeClock::simulated()
@@ -470,26 +527,20 @@ pub fn start(
 
     // worker
     {
-        let ta = params.n_action_steps.unwrap_or(1);
-        let sched = Schedule {
-            ta,
-            period_ns: (1e9 / params.control_rate_hz) as i64,
-            seed: params.seed,
-        };
         let wl = WindowLayout {
             n_cameras: n_cams,
             has_low_dim: has_low,
         };
         let names = params.action_joint_names.clone();
-        let (rate, frame) = (params.control_rate_hz, params.action_frame_id.clone());
+        let frame = params.action_frame_id.clone();
         let lg = log.clone();
-        let (sh, ck) = (shared.clone(), clock.clone());
+        let (sh, ck, seed) = (shared.clone(), clock.clone(), params.seed);
         let publish = Box::new(move |c: &worker::Chunk| -> anyhow::Result<()> {
             let traj = chunk_to_trajectory(
                 &c.actions,
-                ta,
+                c.ta,
                 &names,
-                rate,
+                1e9 / c.period_ns as f64,
                 Time::from_nanos(c.stamp_ns),
                 &frame,
             )?;
@@ -498,7 +549,7 @@ pub fn start(
         let on_error = Box::new(move |m: &str| lg.log(LogLevel::Error, "worker", m));
         std::thread::Builder::new()
             .name("inference".into())
-            .spawn(move || worker::run(sh, ck, wl, sched, predictor, publish, on_error))?;
+            .spawn(move || worker::run(sh, ck, wl, seed, predictor, publish, on_error))?;
     }
 
     // diagnostics
@@ -602,6 +653,12 @@ impl Diagnostics {
         kv(
             "predict_errors",
             (st.predict_errors + st.bad_outputs).to_string(),
+        );
+        kv("limit_clamped_chunks", st.limit_clamped_chunks.to_string());
+        kv("limit_clamped_values", st.limit_clamped_values.to_string());
+        kv(
+            "limit_rejected_chunks",
+            st.limit_rejected_chunks.to_string(),
         );
         let mut level = DiagnosticStatus::OK;
         let mut message = "running".to_string();

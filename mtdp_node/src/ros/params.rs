@@ -2,9 +2,14 @@
 //! validation, and the values declared on the ROS node (so the rcl_interfaces parameter
 //! services report them).
 //!
+//! [`PARAMS`] describes every parameter once (name, type, default, dynamic or read-only,
+//! range, one line of doc); `mtdp_node --help` and the README's parameter table are made from
+//! it, and tests hold the parsing, the declared values and the README to it.
+//!
 //! Values come from [`super::args`] (parameter files and `-p`); defaults that depend on the
 //! checkpoint (`sampler`, `num_inference_steps`, `timestep_spacing`, `n_action_steps`) are
-//! resolved by [`NodeParams::resolve`] once the checkpoint's [`PolicyConfig`] is known.
+//! resolved by [`NodeParams::resolve`] once the checkpoint's [`PolicyConfig`] is known. The
+//! dynamic parameters change while the node runs ([`Live::set`], from `ros2 param set`).
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -12,6 +17,7 @@ use std::path::PathBuf;
 use ros2_client::ParameterValue;
 
 use super::args::RawValue;
+use super::limits::{ActionLimits, LimitMode};
 use crate::config::PolicyConfig;
 use crate::diffusion::{SamplerKind, SamplerSpec, TimestepSpacing};
 
@@ -116,39 +122,371 @@ pub struct NodeParams {
     pub keep_reference_network: bool,
     /// Read every time from `/clock` (rosgraph_msgs/Clock) instead of the system clock.
     pub use_sim_time: bool,
+    /// `action_min`, `action_max`, `max_action_delta`, `action_limit_mode`.
+    pub limits: ActionLimits,
 }
 
-/// Names of all parameters, for warnings about unknown ones.
-pub const NAMES: &[&str] = &[
-    "checkpoint",
-    "sampler",
-    "num_inference_steps",
-    "timestep_spacing",
-    "seed",
-    "control_rate_hz",
-    "n_action_steps",
-    "image_topics",
-    "proprio_topic",
-    "proprio_type",
-    "proprio_joint_names",
-    "action_topic",
-    "action_frame_id",
-    "obs_max_age_s",
-    "stamp_tolerance_s",
-    "action_joint_names",
-    "image_qos_reliability",
-    "image_qos_depth",
-    "proprio_qos_reliability",
-    "proprio_qos_depth",
-    "action_qos_reliability",
-    "action_qos_depth",
-    "diagnostics_period_s",
-    "reset_service_mapping",
-    "weights",
-    "threads",
-    "keep_reference_network",
-    "use_sim_time",
+/// The type of a parameter's value (as declared on the node).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kind {
+    Bool,
+    Int,
+    Double,
+    String,
+    StringArray,
+    DoubleArray,
+}
+
+impl Kind {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Bool => "bool",
+            Self::Int => "int",
+            Self::Double => "double",
+            Self::String => "string",
+            Self::StringArray => "string[]",
+            Self::DoubleArray => "double[]",
+        }
+    }
+}
+
+/// One parameter of the node.
+#[derive(Clone, Copy, Debug)]
+pub struct ParamDoc {
+    pub name: &'static str,
+    pub kind: Kind,
+    /// The default, as text (`required`, or what an empty value means).
+    pub default: &'static str,
+    /// Changes while the node runs (`ros2 param set`), from the next chunk on; the others are
+    /// read-only.
+    pub dynamic: bool,
+    /// Allowed values, as text.
+    pub range: &'static str,
+    pub doc: &'static str,
+}
+
+const fn param(
+    name: &'static str,
+    kind: Kind,
+    default: &'static str,
+    dynamic: bool,
+    range: &'static str,
+    doc: &'static str,
+) -> ParamDoc {
+    ParamDoc {
+        name,
+        kind,
+        default,
+        dynamic,
+        range,
+        doc,
+    }
+}
+
+use Kind::{Bool, Double, DoubleArray, Int, String as Str, StringArray};
+
+/// Every parameter of the node.
+pub const PARAMS: &[ParamDoc] = &[
+    param(
+        "checkpoint",
+        Str,
+        "required",
+        false,
+        "a file",
+        "the policy: `.safetensors` of `mtdp train` / `mtdp import`",
+    ),
+    param(
+        "sampler",
+        Str,
+        "the checkpoint's",
+        true,
+        "ddpm, ddim, dpmpp",
+        "the reverse-diffusion sampler",
+    ),
+    param(
+        "num_inference_steps",
+        Int,
+        "the checkpoint's",
+        true,
+        "1 ..= num_train_timesteps",
+        "sampler steps per chunk",
+    ),
+    param(
+        "timestep_spacing",
+        Str,
+        "the checkpoint's",
+        true,
+        "leading, trailing, linspace",
+        "how the sampler's timesteps are spread",
+    ),
+    param(
+        "seed",
+        Int,
+        "0",
+        false,
+        ">= 0",
+        "noise seed of chunk k is seed + k",
+    ),
+    param(
+        "control_rate_hz",
+        Double,
+        "10.0",
+        true,
+        "> 0",
+        "control steps per second (the spacing of a chunk's points)",
+    ),
+    param(
+        "n_action_steps",
+        Int,
+        "the checkpoint's",
+        true,
+        "1 ..= horizon - action_start",
+        "actions executed per chunk (Ta)",
+    ),
+    param(
+        "image_topics",
+        StringArray,
+        "[]",
+        false,
+        "one per camera of the checkpoint",
+        "camera topics (sensor_msgs/Image), in the checkpoint's camera order",
+    ),
+    param(
+        "proprio_topic",
+        Str,
+        "/joint_states",
+        false,
+        "a topic",
+        "the low-dim observation topic",
+    ),
+    param(
+        "proprio_type",
+        Str,
+        "joint_state",
+        false,
+        "joint_state, float32_multi_array",
+        "its message type",
+    ),
+    param(
+        "proprio_joint_names",
+        StringArray,
+        "[] (positions in order)",
+        false,
+        "one per low-dim value",
+        "JointState names making up the low-dim observation",
+    ),
+    param(
+        "action_topic",
+        Str,
+        "~/action_chunk",
+        false,
+        "a topic",
+        "where chunks go (trajectory_msgs/JointTrajectory)",
+    ),
+    param(
+        "action_frame_id",
+        Str,
+        "\"\"",
+        false,
+        "",
+        "frame_id of the chunk header",
+    ),
+    param(
+        "action_joint_names",
+        StringArray,
+        "required",
+        false,
+        "one per action dimension",
+        "joint names of the chunk",
+    ),
+    param(
+        "action_min",
+        DoubleArray,
+        "[] (none)",
+        true,
+        "one value, or one per action dimension",
+        "lower bound of each published action value",
+    ),
+    param(
+        "action_max",
+        DoubleArray,
+        "[] (none)",
+        true,
+        "one value, or one per action dimension",
+        "upper bound of each published action value",
+    ),
+    param(
+        "max_action_delta",
+        DoubleArray,
+        "[] (none)",
+        true,
+        "> 0; one, or one per dimension",
+        "largest change per control step (also from the previous chunk's last action)",
+    ),
+    param(
+        "action_limit_mode",
+        Str,
+        "clamp",
+        true,
+        "clamp, reject",
+        "clamp offending values, or drop the chunk (counted in /diagnostics)",
+    ),
+    param(
+        "obs_max_age_s",
+        Double,
+        "0.5",
+        false,
+        "> 0",
+        "no chunk from observations older than this (sim time under use_sim_time)",
+    ),
+    param(
+        "stamp_tolerance_s",
+        Double,
+        "0.5 / control_rate_hz",
+        false,
+        "> 0",
+        "camera and proprio stamps of one step differ by at most this",
+    ),
+    param(
+        "image_qos_reliability",
+        Str,
+        "best_effort",
+        false,
+        "best_effort, reliable",
+        "camera subscriptions (sensor data)",
+    ),
+    param(
+        "image_qos_depth",
+        Int,
+        "2",
+        false,
+        ">= 1",
+        "camera subscriptions: keep last",
+    ),
+    param(
+        "proprio_qos_reliability",
+        Str,
+        "best_effort",
+        false,
+        "best_effort, reliable",
+        "proprio subscription (sensor data)",
+    ),
+    param(
+        "proprio_qos_depth",
+        Int,
+        "10",
+        false,
+        ">= 1",
+        "proprio subscription: keep last",
+    ),
+    param(
+        "action_qos_reliability",
+        Str,
+        "reliable",
+        false,
+        "best_effort, reliable",
+        "chunk publisher",
+    ),
+    param(
+        "action_qos_depth",
+        Int,
+        "10",
+        false,
+        ">= 1",
+        "chunk publisher: keep last",
+    ),
+    param(
+        "diagnostics_period_s",
+        Double,
+        "1.0",
+        false,
+        "> 0",
+        "period of /diagnostics",
+    ),
+    param(
+        "reset_service_mapping",
+        Str,
+        "both",
+        false,
+        "both, enhanced, cyclone",
+        "request layouts `~/reset` answers (rmw_fastrtps, rmw_cyclonedds)",
+    ),
+    param(
+        "weights",
+        Str,
+        "f32",
+        false,
+        "f32, bf16, f16, int8",
+        "weight storage of the batch-1 fast path",
+    ),
+    param(
+        "threads",
+        Int,
+        "the cores, up to 4",
+        false,
+        ">= 1",
+        "threads of the fast path",
+    ),
+    param(
+        "keep_reference_network",
+        Bool,
+        "false",
+        false,
+        "",
+        "keep the candle copy of the network beside the fast one",
+    ),
+    param(
+        "use_sim_time",
+        Bool,
+        "false",
+        false,
+        "",
+        "read every time from /clock (rosgraph_msgs/Clock)",
+    ),
 ];
+
+/// The descriptor of `name`.
+pub fn doc(name: &str) -> Option<&'static ParamDoc> {
+    PARAMS.iter().find(|p| p.name == name)
+}
+
+/// The parameter table (Markdown), as in the README.
+pub fn markdown_table() -> String {
+    let mut out = String::from(
+        "| parameter | type | default | dynamic | range | meaning |\n|---|---|---|---|---|---|\n",
+    );
+    for p in PARAMS {
+        out += &format!(
+            "| `{}` | {} | {} | {} | {} | {} |\n",
+            p.name,
+            p.kind.name(),
+            p.default,
+            if p.dynamic { "yes" } else { "read-only" },
+            p.range,
+            p.doc
+        );
+    }
+    out
+}
+
+/// The parameter list of `mtdp_node --help`.
+pub fn help_text() -> String {
+    let w = PARAMS.iter().map(|p| p.name.len()).max().unwrap_or(0);
+    PARAMS
+        .iter()
+        .map(|p| {
+            format!(
+                "  {:w$}  {:8}  {}{} (default {}; {})\n",
+                p.name,
+                p.kind.name(),
+                if p.dynamic { "[dynamic] " } else { "" },
+                p.doc,
+                p.default,
+                p.range
+            )
+        })
+        .collect()
+}
 
 struct Reader<'a>(&'a BTreeMap<String, RawValue>);
 
@@ -183,6 +521,32 @@ impl Reader<'_> {
                 name,
                 format!("expected a non-negative integer, got {v:?}"),
             )),
+        }
+    }
+    /// A list of numbers (a single number is a list of one).
+    fn floats(&self, name: &str) -> Result<Option<Vec<f64>>, ParamError> {
+        let num = |v: &RawValue| match v {
+            RawValue::Double(d) => Some(*d),
+            RawValue::Int(i) => Some(*i as f64),
+            _ => None,
+        };
+        match self.0.get(name) {
+            None => Ok(None),
+            Some(RawValue::Array(items)) => items
+                .iter()
+                .map(|i| {
+                    num(i).ok_or_else(|| {
+                        perr(
+                            name,
+                            format!("expected an array of numbers, got element {i:?}"),
+                        )
+                    })
+                })
+                .collect::<Result<Vec<_>, _>>()
+                .map(Some),
+            Some(v) => num(v)
+                .map(|x| Some(vec![x]))
+                .ok_or_else(|| perr(name, format!("expected an array of numbers, got {v:?}"))),
         }
     }
     fn strings(&self, name: &str) -> Result<Option<Vec<String>>, ParamError> {
@@ -330,11 +694,26 @@ impl NodeParams {
         }
         let keep_reference_network = r.boolean("keep_reference_network")?.unwrap_or(false);
         let use_sim_time = r.boolean("use_sim_time")?.unwrap_or(false);
+        let limits = ActionLimits {
+            min: r.floats("action_min")?.unwrap_or_default(),
+            max: r.floats("action_max")?.unwrap_or_default(),
+            max_delta: r.floats("max_action_delta")?.unwrap_or_default(),
+            mode: r
+                .string("action_limit_mode")?
+                .map(|s| s.parse::<LimitMode>())
+                .transpose()
+                .map_err(|e| perr("action_limit_mode", e))?
+                .unwrap_or(LimitMode::Clamp),
+        };
+        limits
+            .check(action_joint_names.len())
+            .map_err(|(n, m)| perr(n, m))?;
         Ok(Self {
             weights,
             threads,
             keep_reference_network,
             use_sim_time,
+            limits,
             reset_service_mapping,
             checkpoint,
             sampler,
@@ -398,21 +777,31 @@ impl NodeParams {
                 ),
             ));
         }
-        let max_ta = cfg.horizon + 1 - cfg.n_obs_steps;
+        let bounds = Bounds::of(cfg);
         let ta = *self.n_action_steps.get_or_insert(cfg.n_action_steps);
-        if ta > max_ta {
-            return Err(perr(
-                "n_action_steps",
-                format!("{ta} exceeds horizon - n_obs_steps + 1 = {max_ta} of the checkpoint"),
-            ));
-        }
+        bounds
+            .check_action_steps(ta)
+            .map_err(|m| perr("n_action_steps", m))?;
         let mut spec = cfg.sampler.clone();
         spec.kind = *self.sampler.get_or_insert(spec.kind);
         spec.num_inference_steps = *self
             .num_inference_steps
             .get_or_insert(spec.num_inference_steps);
         spec.timestep_spacing = *self.timestep_spacing.get_or_insert(spec.timestep_spacing);
+        bounds
+            .check_inference_steps(spec.num_inference_steps)
+            .map_err(|m| perr("num_inference_steps", m))?;
         Ok(spec)
+    }
+
+    /// The dynamic parameters' values (after [`Self::resolve`], whose sampler is `sampler`).
+    pub fn live(&self, sampler: SamplerSpec) -> Live {
+        Live {
+            sampler,
+            n_action_steps: self.n_action_steps.unwrap_or(1),
+            control_rate_hz: self.control_rate_hz,
+            limits: self.limits.clone(),
+        }
     }
 
     /// The values declared on the node (after [`Self::resolve`]).
@@ -459,6 +848,16 @@ impl NodeParams {
                 P::Boolean(self.keep_reference_network),
             ),
             ("use_sim_time", P::Boolean(self.use_sim_time)),
+            ("action_min", P::DoubleArray(self.limits.min.clone())),
+            ("action_max", P::DoubleArray(self.limits.max.clone())),
+            (
+                "max_action_delta",
+                P::DoubleArray(self.limits.max_delta.clone()),
+            ),
+            (
+                "action_limit_mode",
+                P::String(self.limits.mode.name().into()),
+            ),
             ("control_rate_hz", P::Double(self.control_rate_hz)),
             (
                 "n_action_steps",
@@ -506,6 +905,116 @@ impl NodeParams {
     }
 }
 
+/// What the checkpoint allows the dynamic parameters.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Bounds {
+    /// horizon - action_start.
+    pub max_action_steps: usize,
+    pub num_train_timesteps: usize,
+    pub action_dim: usize,
+}
+
+impl Bounds {
+    pub fn of(cfg: &PolicyConfig) -> Self {
+        Self {
+            max_action_steps: cfg.horizon.saturating_sub(cfg.action_start()),
+            num_train_timesteps: cfg.schedule.num_train_timesteps,
+            action_dim: cfg.action_dim,
+        }
+    }
+
+    fn check_action_steps(&self, ta: usize) -> Result<(), String> {
+        if ta == 0 {
+            return Err("must be at least 1".into());
+        }
+        if ta > self.max_action_steps {
+            return Err(format!(
+                "{ta} exceeds horizon - action_start = {} of the checkpoint",
+                self.max_action_steps
+            ));
+        }
+        Ok(())
+    }
+
+    fn check_inference_steps(&self, n: usize) -> Result<(), String> {
+        if n == 0 || n > self.num_train_timesteps {
+            return Err(format!(
+                "{n}: expected 1 ..= {} (the checkpoint's num_train_timesteps)",
+                self.num_train_timesteps
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// The dynamic parameters: read by the inference thread at every chunk, changed by
+/// [`Live::set`] (the node's parameter services).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Live {
+    pub sampler: SamplerSpec,
+    pub n_action_steps: usize,
+    pub control_rate_hz: f64,
+    pub limits: ActionLimits,
+}
+
+impl Live {
+    /// The control period in nanoseconds.
+    pub fn period_ns(&self) -> i64 {
+        (1e9 / self.control_rate_hz) as i64
+    }
+
+    /// Sets dynamic parameter `name` to `value` after checking it; a read-only or unknown
+    /// parameter, a value of the wrong type or out of range leaves everything as it was and
+    /// the error says why.
+    pub fn set(&mut self, name: &str, value: &ParameterValue, b: &Bounds) -> Result<(), String> {
+        use ParameterValue as P;
+        let Some(d) = doc(name) else {
+            return Err(format!("`{name}` is not a parameter of this node"));
+        };
+        if !d.dynamic {
+            return Err(format!(
+                "`{name}` is read-only: it is set when the node starts (restart it with -p {name}:=...)"
+            ));
+        }
+        let kind_err = || format!("`{name}` takes a {}, got {value:?}", d.kind.name());
+        let mut next = self.clone();
+        match (name, value) {
+            ("sampler", P::String(s)) => {
+                next.sampler.kind = s.parse().map_err(|e| format!("{e}"))?
+            }
+            ("timestep_spacing", P::String(s)) => {
+                next.sampler.timestep_spacing = s.parse().map_err(|e| format!("{e}"))?
+            }
+            ("num_inference_steps", P::Integer(n)) => {
+                let n = usize::try_from(*n).map_err(|_| format!("{n}: must be at least 1"))?;
+                b.check_inference_steps(n)?;
+                next.sampler.num_inference_steps = n;
+            }
+            ("n_action_steps", P::Integer(n)) => {
+                let n = usize::try_from(*n).map_err(|_| format!("{n}: must be at least 1"))?;
+                b.check_action_steps(n)?;
+                next.n_action_steps = n;
+            }
+            ("control_rate_hz", P::Double(hz)) => {
+                if !(hz.is_finite() && *hz > 0.0) {
+                    return Err(format!("{hz}: must be a positive number"));
+                }
+                next.control_rate_hz = *hz;
+            }
+            ("action_min", P::DoubleArray(v)) => next.limits.min = v.clone(),
+            ("action_max", P::DoubleArray(v)) => next.limits.max = v.clone(),
+            ("max_action_delta", P::DoubleArray(v)) => next.limits.max_delta = v.clone(),
+            ("action_limit_mode", P::String(s)) => next.limits.mode = s.parse()?,
+            _ => return Err(kind_err()),
+        }
+        next.limits
+            .check(b.action_dim)
+            .map_err(|(n, m)| format!("{n} {m}"))?;
+        *self = next;
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -518,6 +1027,121 @@ mod tests {
     }
     fn names(n: &[&str]) -> RawValue {
         RawValue::Array(n.iter().map(|s| RawValue::String(s.to_string())).collect())
+    }
+
+    #[test]
+    fn every_parameter_has_one_descriptor_and_is_declared_with_its_type() {
+        let mut seen = std::collections::BTreeSet::new();
+        assert!(PARAMS.iter().all(|p| seen.insert(p.name)), "a name twice");
+        let base = raw(&[
+            ("checkpoint", RawValue::String("c.safetensors".into())),
+            ("action_joint_names", names(&["x", "y"])),
+        ]);
+        let declared = NodeParams::from_raw(&base).unwrap().declared();
+        let got: std::collections::BTreeSet<&str> = declared.iter().map(|d| d.0).collect();
+        assert_eq!(got, seen, "declared parameters differ from the descriptors");
+        for (name, v) in &declared {
+            let kind = doc(name).unwrap().kind;
+            let ok = matches!(
+                (kind, v),
+                (Kind::Bool, ParameterValue::Boolean(_))
+                    | (Kind::Int, ParameterValue::Integer(_))
+                    | (Kind::Double, ParameterValue::Double(_))
+                    | (Kind::String, ParameterValue::String(_))
+                    | (Kind::StringArray, ParameterValue::StringArray(_))
+                    | (Kind::DoubleArray, ParameterValue::DoubleArray(_))
+            );
+            assert!(ok, "`{name}` is declared as {v:?}, described as {kind:?}");
+        }
+        // a value of another type is refused, naming the parameter
+        for p in PARAMS {
+            let wrong = match p.kind {
+                Kind::String => RawValue::Bool(true),
+                _ => RawValue::String("x".into()),
+            };
+            let mut m = base.clone();
+            m.insert(p.name.into(), wrong);
+            match NodeParams::from_raw(&m) {
+                Err(e) => assert_eq!(e.name, p.name),
+                Ok(_) => panic!("`{}` accepted a value of another type", p.name),
+            }
+        }
+    }
+
+    #[test]
+    fn the_readme_table_is_the_descriptors() {
+        let readme = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../README.md"))
+            .expect("README.md");
+        let (begin, end) = ("<!-- params:begin -->\n", "<!-- params:end -->");
+        let a = readme
+            .find(begin)
+            .expect("README has the params:begin marker")
+            + begin.len();
+        let b = readme.find(end).expect("README has the params:end marker");
+        assert_eq!(
+            &readme[a..b],
+            markdown_table(),
+            "README's parameter table is out of date: paste `mtdp_node --params-table`"
+        );
+    }
+
+    #[test]
+    fn live_changes_are_checked_and_read_only_ones_refused() {
+        use ParameterValue as P;
+        let b = Bounds {
+            max_action_steps: 8,
+            num_train_timesteps: 100,
+            action_dim: 2,
+        };
+        let mut l = Live {
+            sampler: SamplerSpec::default(),
+            n_action_steps: 8,
+            control_rate_hz: 10.0,
+            limits: ActionLimits::default(),
+        };
+        l.set("sampler", &P::String("ddim".into()), &b).unwrap();
+        l.set("num_inference_steps", &P::Integer(10), &b).unwrap();
+        l.set("n_action_steps", &P::Integer(4), &b).unwrap();
+        l.set("control_rate_hz", &P::Double(20.0), &b).unwrap();
+        l.set("action_max", &P::DoubleArray(vec![1.0, 2.0]), &b)
+            .unwrap();
+        l.set("action_limit_mode", &P::String("reject".into()), &b)
+            .unwrap();
+        assert_eq!(l.sampler.kind, SamplerKind::Ddim);
+        assert_eq!((l.n_action_steps, l.period_ns()), (4, 50_000_000));
+        let before = l.clone();
+        for (name, v, why) in [
+            ("n_action_steps", P::Integer(9), "exceeds"),
+            ("n_action_steps", P::Integer(0), "at least 1"),
+            (
+                "num_inference_steps",
+                P::Integer(101),
+                "num_train_timesteps",
+            ),
+            ("control_rate_hz", P::Double(-1.0), "positive"),
+            ("sampler", P::String("euler".into()), "euler"),
+            (
+                "action_min",
+                P::DoubleArray(vec![5.0]),
+                "exceeds action_max",
+            ),
+            (
+                "max_action_delta",
+                P::DoubleArray(vec![1.0, 1.0, 1.0]),
+                "one per",
+            ),
+            ("n_action_steps", P::Double(4.0), "takes a int"),
+            (
+                "checkpoint",
+                P::String("other.safetensors".into()),
+                "read-only",
+            ),
+            ("nope", P::Integer(1), "not a parameter"),
+        ] {
+            let e = l.set(name, &v, &b).unwrap_err();
+            assert!(e.contains(why), "{name} = {v:?}: {e}");
+            assert_eq!(l, before, "{name}: a refused value changed something");
+        }
     }
 
     #[test]

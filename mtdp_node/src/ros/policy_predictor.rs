@@ -4,31 +4,26 @@
 use anyhow::Context as _;
 use candle_core::{Device, Tensor};
 
-use super::worker::{ChunkPredictor, ObsWindow};
-use crate::diffusion::SamplerSpec;
+use super::worker::{ChunkPredictor, ChunkRequest, ObsWindow};
 use crate::policy::{ObsBatch, Policy, PredictOptions};
 
-/// The loaded policy with the node's sampler choice and the number of executed steps.
+/// The loaded policy; each request brings the sampler and the number of executed steps.
 pub struct PolicyPredictor {
     policy: Policy,
-    sampler: SamplerSpec,
-    n_action_steps: usize,
     device: Device,
 }
 
 impl PolicyPredictor {
-    pub fn new(policy: Policy, sampler: SamplerSpec, n_action_steps: usize) -> Self {
+    pub fn new(policy: Policy) -> Self {
         Self {
             policy,
-            sampler,
-            n_action_steps,
             device: Device::Cpu,
         }
     }
 }
 
 impl ChunkPredictor for PolicyPredictor {
-    fn predict(&mut self, obs: &ObsWindow, seed: u64) -> anyhow::Result<Vec<f32>> {
+    fn predict(&mut self, obs: &ObsWindow, req: &ChunkRequest) -> anyhow::Result<Vec<f32>> {
         let cfg = self.policy.config();
         let to = cfg.n_obs_steps;
         let mut batch = ObsBatch::default();
@@ -48,14 +43,15 @@ impl ChunkPredictor for PolicyPredictor {
             off += ld.dim;
         }
         let opts = PredictOptions {
-            sampler: Some(self.sampler.clone()),
-            seed,
+            sampler: Some(req.sampler.clone()),
+            seed: req.seed,
             init_noise: None,
         };
         let chunk = self.policy.predict(&batch, &opts)?;
-        // steps [To-1, To-1+Ta') of the predicted horizon
+        // steps [start, start + Ta) of the predicted horizon (start: To - 1, or To for
+        // diffusion_policy's UNet lowdim convention)
         let pred = chunk.action_pred.squeeze(0)?;
-        let actions = pred.narrow(0, to - 1, self.n_action_steps)?;
+        let actions = pred.narrow(0, cfg.action_start(), req.n_action_steps)?;
         Ok(actions.flatten_all()?.to_vec1::<f32>()?)
     }
 }

@@ -24,6 +24,8 @@ use parking_lot::{Condvar, Mutex};
 
 use super::clock::NodeClock;
 use super::obs_buffer::{NotReady, ObsBuffer, Window};
+use super::params::Live;
+use crate::diffusion::SamplerSpec;
 
 /// The observation window in the policy's layout (flat `f32`, batch 1).
 #[derive(Clone, Debug, Default)]
@@ -34,9 +36,18 @@ pub struct ObsWindow {
     pub low_dim: Vec<f32>,
 }
 
-/// Computes one action chunk: `ta x action_dim` values, row-major.
+/// What one chunk is computed with (the dynamic parameters at its start).
+#[derive(Clone, Debug)]
+pub struct ChunkRequest {
+    pub seed: u64,
+    /// Ta: the rows of the chunk.
+    pub n_action_steps: usize,
+    pub sampler: SamplerSpec,
+}
+
+/// Computes one action chunk: `n_action_steps x action_dim` values, row-major.
 pub trait ChunkPredictor: Send {
-    fn predict(&mut self, obs: &ObsWindow, seed: u64) -> anyhow::Result<Vec<f32>>;
+    fn predict(&mut self, obs: &ObsWindow, req: &ChunkRequest) -> anyhow::Result<Vec<f32>>;
 }
 
 /// How the sources of an observation step map to the window (sources: cameras in order, then
@@ -70,6 +81,9 @@ impl WindowLayout {
 pub struct Chunk {
     /// ta x dim, row-major.
     pub actions: Vec<f32>,
+    /// Rows (Ta) and their spacing.
+    pub ta: usize,
+    pub period_ns: i64,
     /// Time of the first action (ns).
     pub stamp_ns: i64,
     pub seq: u64,
@@ -83,6 +97,10 @@ pub struct Stats {
     pub starved: u64,
     pub predict_errors: u64,
     pub bad_outputs: u64,
+    /// Safety limits: chunks with clamped values, the values clamped, chunks rejected.
+    pub limit_clamped_chunks: u64,
+    pub limit_clamped_values: u64,
+    pub limit_rejected_chunks: u64,
     /// Inference latencies (s), last 256.
     pub inference_s: VecDeque<f64>,
     /// Newest observation received -> chunk published (s, on the node's clock: sim time
@@ -113,28 +131,23 @@ pub fn quantile(v: &VecDeque<f64>, p: f64) -> Option<f64> {
 /// State shared by the subscriptions, the worker and the diagnostics.
 pub struct Shared {
     pub buffer: Mutex<ObsBuffer>,
+    /// The dynamic parameters, read at the start of every chunk.
+    pub live: Mutex<Live>,
     pub wake: Condvar,
     pub stats: Mutex<Stats>,
     pub shutdown: AtomicBool,
 }
 
 impl Shared {
-    pub fn new(buffer: ObsBuffer) -> Arc<Self> {
+    pub fn new(buffer: ObsBuffer, live: Live) -> Arc<Self> {
         Arc::new(Self {
             buffer: Mutex::new(buffer),
+            live: Mutex::new(live),
             wake: Condvar::new(),
             stats: Mutex::new(Stats::default()),
             shutdown: AtomicBool::new(false),
         })
     }
-}
-
-/// The schedule parameters.
-#[derive(Clone, Debug)]
-pub struct Schedule {
-    pub ta: usize,
-    pub period_ns: i64,
-    pub seed: u64,
 }
 
 /// Publishes a chunk (the DDS side).
@@ -146,17 +159,18 @@ pub fn run(
     shared: Arc<Shared>,
     clock: Arc<NodeClock>,
     layout: WindowLayout,
-    sched: Schedule,
+    seed: u64,
     mut predictor: Box<dyn ChunkPredictor>,
     mut publish: PublishFn,
     mut on_error: Box<dyn FnMut(&str) + Send>,
 ) {
-    let chunk_ns = sched.ta as i64 * sched.period_ns;
     let mut boundary: Option<i64> = None; // when the current chunk runs out
     let mut generation = shared.buffer.lock().generation();
     let mut seq = 0u64;
     // when the last chunk was published
     let mut free_at = i64::MIN;
+    // the last action published (the change bound of the safety limits starts from it)
+    let mut last_action: Option<Vec<f32>> = None;
     while !shared.shutdown.load(Ordering::Relaxed) {
         // under sim time, the observations there at the moment the chunk was due to start
         let mut cutoff = i64::MAX;
@@ -171,6 +185,7 @@ pub fn run(
             if g != generation {
                 generation = g;
                 boundary = None;
+                last_action = None;
             }
         }
         if let Some(b) = boundary {
@@ -194,6 +209,7 @@ pub fn run(
             if buf.generation() != generation {
                 generation = buf.generation();
                 boundary = None;
+                last_action = None;
             }
             match buf.window_until(now, cutoff) {
                 Ok(w) => w,
@@ -210,8 +226,15 @@ pub fn run(
         };
         shared.stats.lock().not_ready = None;
         let obs = layout.assemble(&window);
+        let live = shared.live.lock().clone();
+        let (ta, period_ns) = (live.n_action_steps, live.period_ns());
+        let req = ChunkRequest {
+            seed: seed.wrapping_add(seq),
+            n_action_steps: ta,
+            sampler: live.sampler.clone(),
+        };
         let t0 = std::time::Instant::now();
-        let result = predictor.predict(&obs, sched.seed.wrapping_add(seq));
+        let result = predictor.predict(&obs, &req);
         let t1 = clock.now_ns().unwrap_or(now);
         {
             let mut st = shared.stats.lock();
@@ -220,8 +243,15 @@ pub fn run(
         if shared.buffer.lock().generation() != window.generation {
             continue; // reset while predicting: this chunk belongs to the previous episode
         }
-        let actions = match result {
-            Ok(a) => a,
+        let mut actions = match result {
+            Ok(a) if !a.is_empty() && a.len() % ta == 0 => a,
+            Ok(a) => {
+                let msg = format!("the policy returned {} values for {ta} actions", a.len());
+                shared.stats.lock().bad_outputs += 1;
+                on_error(&msg);
+                boundary = None;
+                continue;
+            }
             Err(e) => {
                 let msg = format!("inference failed: {e:#}");
                 {
@@ -246,6 +276,23 @@ pub fn run(
             boundary = None;
             continue;
         }
+        let dim = actions.len() / ta;
+        let outcome = live.limits.apply(&mut actions, dim, last_action.as_deref());
+        {
+            let mut st = shared.stats.lock();
+            st.limit_clamped_values += outcome.clamped as u64;
+            st.limit_clamped_chunks += u64::from(outcome.clamped > 0);
+            st.limit_rejected_chunks += u64::from(outcome.rejected.is_some());
+        }
+        if let Some(why) = outcome.rejected {
+            on_error(&format!(
+                "chunk rejected by the safety limits (action_limit_mode reject): {why}"
+            ));
+            boundary = None;
+            // a retry on the same observations would be rejected again
+            std::thread::sleep(Duration::from_nanos(period_ns.clamp(0, 50_000_000) as u64));
+            continue;
+        }
         let stamp_ns = match boundary {
             Some(b) if t1 <= b => b,
             Some(_) => {
@@ -254,8 +301,11 @@ pub fn run(
             }
             None => t1,
         };
+        last_action = Some(actions[(ta - 1) * dim..].to_vec());
         let chunk = Chunk {
             actions,
+            ta,
+            period_ns,
             stamp_ns,
             seq,
         };
@@ -271,7 +321,7 @@ pub fn run(
             &mut st.obs_to_chunk_s,
             (done - window.newest_recv_ns) as f64 * 1e-9,
         );
-        boundary = Some(stamp_ns + chunk_ns);
+        boundary = Some(stamp_ns + ta as i64 * period_ns);
     }
 }
 
@@ -284,13 +334,22 @@ mod tests {
     /// Sums the window and sleeps a fixed time: a stand-in for the network to test the schedule.
     struct Summer {
         sleep: Duration,
-        ta: usize,
     }
     impl ChunkPredictor for Summer {
-        fn predict(&mut self, obs: &ObsWindow, _seed: u64) -> anyhow::Result<Vec<f32>> {
+        fn predict(&mut self, obs: &ObsWindow, req: &ChunkRequest) -> anyhow::Result<Vec<f32>> {
             std::thread::sleep(self.sleep);
             let s: f32 = obs.low_dim.iter().sum();
-            Ok(vec![s; self.ta])
+            Ok(vec![s; req.n_action_steps])
+        }
+    }
+
+    /// Ta actions every `period_ns`, no limits.
+    fn live(ta: usize, period_ns: i64) -> Live {
+        Live {
+            sampler: SamplerSpec::default(),
+            n_action_steps: ta,
+            control_rate_hz: 1e9 / period_ns as f64,
+            limits: Default::default(),
         }
     }
 
@@ -313,7 +372,7 @@ mod tests {
     }
 
     fn run_for(infer_ms: u64, ta: usize) -> (Vec<Chunk>, Stats) {
-        let shared = Shared::new(ObsBuffer::new(1, 0, 2, 0.005, 0.5));
+        let shared = Shared::new(ObsBuffer::new(1, 0, 2, 0.005, 0.5), live(ta, 20_000_000));
         let out = Arc::new(Mutex::new(Vec::new()));
         let stop = Arc::new(AtomicBool::new(false));
         let (s2, o2) = (shared.clone(), out.clone());
@@ -325,14 +384,9 @@ mod tests {
                     n_cameras: 0,
                     has_low_dim: true,
                 },
-                Schedule {
-                    ta,
-                    period_ns: 20_000_000,
-                    seed: 0,
-                },
+                0,
                 Box::new(Summer {
                     sleep: Duration::from_millis(infer_ms),
-                    ta,
                 }),
                 Box::new(move |c| {
                     o2.lock().push(c.clone());
@@ -388,7 +442,7 @@ mod tests {
     #[test]
     fn sim_time_lockstep_has_no_overruns() {
         let (ta, period) = (2usize, 20_000_000i64);
-        let shared = Shared::new(ObsBuffer::new(1, 0, 2, 0.005, 0.5));
+        let shared = Shared::new(ObsBuffer::new(1, 0, 2, 0.005, 0.5), live(ta, period));
         let clock = Arc::new(NodeClock::simulated());
         let out = Arc::new(Mutex::new(Vec::<Chunk>::new()));
         let (s2, c2, o2) = (shared.clone(), clock.clone(), out.clone());
@@ -400,15 +454,10 @@ mod tests {
                     n_cameras: 0,
                     has_low_dim: true,
                 },
-                Schedule {
-                    ta,
-                    period_ns: period,
-                    seed: 0,
-                },
+                0,
                 // inference 3 control periods long (in wall time)
                 Box::new(Summer {
                     sleep: Duration::from_millis(60),
-                    ta,
                 }),
                 Box::new(move |c| {
                     o2.lock().push(c.clone());

@@ -8,7 +8,9 @@ use std::time::{Duration, Instant};
 
 use parking_lot::Mutex;
 use ros2_client::qos::{History, WhenFull};
-use ros2_client::rcl_interfaces::{GetParametersRequest, GetParametersResponse};
+use ros2_client::rcl_interfaces::{
+    GetParametersRequest, GetParametersResponse, SetParametersRequest, SetParametersResponse,
+};
 use ros2_client::ParameterValue;
 use ros2_client::{
     Context, Message, MessageTypeName, Name, Node, NodeName, NodeOptions, Publisher, QosProfile,
@@ -22,10 +24,12 @@ use msg_bridge::msg::sensor_msgs::{Image, JointState};
 use msg_bridge::msg::std_msgs::Header;
 use msg_bridge::msg::trajectory_msgs::JointTrajectory;
 use msg_bridge::msg::RosType;
+use mtdp::diffusion::{SamplerKind, SamplerSpec, TimestepSpacing};
 use mtdp::ros::args::{parse_args, RawValue};
 use mtdp::ros::node::{make_context, start, ObsLayout, RunningNode};
+use mtdp::ros::params::Bounds;
 use mtdp::ros::params::NodeParams;
-use mtdp::ros::worker::{ChunkPredictor, ObsWindow};
+use mtdp::ros::worker::{ChunkPredictor, ChunkRequest, ObsWindow};
 use std::collections::BTreeMap;
 
 /// A domain id for test number `idx` of this process (0..=232, away from 0).
@@ -165,6 +169,35 @@ impl Peer {
             .expect("get_parameters answered");
         resp.values.into_iter().map(ParameterValue::from).collect()
     }
+
+    /// Sets `params` on `node` through its `set_parameters` service; (successful, reason) per
+    /// parameter.
+    pub fn set_parameters(
+        &mut self,
+        node: &str,
+        params: &[(&str, ParameterValue)],
+    ) -> Vec<(bool, String)> {
+        let parameter = params
+            .iter()
+            .map(|(n, v)| ros2_client::parameters::raw::Parameter {
+                name: n.to_string(),
+                value: v.clone().into(),
+            })
+            .collect();
+        let resp: SetParametersResponse = self
+            .call(
+                &format!("{node}/set_parameters"),
+                "rcl_interfaces",
+                "SetParameters",
+                SetParametersRequest { parameter },
+                Duration::from_secs(5),
+            )
+            .expect("set_parameters answered");
+        resp.results
+            .into_iter()
+            .map(|r| (r.successful, r.reason))
+            .collect()
+    }
 }
 
 pub fn header(stamp_ns: i64) -> Header {
@@ -214,17 +247,22 @@ pub const TA: usize = 4;
 /// Stand-in predictor for the DDS loop tests. Each action row = [newest proprio x, newest image mean]: traceable to its observations.
 pub struct Echo;
 impl ChunkPredictor for Echo {
-    fn predict(&mut self, obs: &ObsWindow, _seed: u64) -> anyhow::Result<Vec<f32>> {
+    fn predict(&mut self, obs: &ObsWindow, req: &ChunkRequest) -> anyhow::Result<Vec<f32>> {
         let x = obs.low_dim[obs.low_dim.len() - 2];
         let img = &obs.images[0];
         let plane = img.len() / 2; // To = 2
         let mean = img[plane..].iter().sum::<f32>() / plane as f32;
         std::thread::sleep(Duration::from_millis(5));
-        Ok([x, mean].repeat(TA))
+        Ok([x, mean].repeat(req.n_action_steps))
     }
 }
 
 pub fn start_node(domain: u16) -> RunningNode {
+    start_node_with(domain, &[])
+}
+
+/// [`start_node`] with more parameters (`extra` replaces the defaults of the same name).
+pub fn start_node_with(domain: u16, extra: &[(&str, RawValue)]) -> RunningNode {
     let ros = parse_args(
         ["--ros-args", "-r", "__node:=mtdp_node"]
             .iter()
@@ -244,17 +282,30 @@ pub fn start_node(domain: u16) -> RunningNode {
         ("timestep_spacing", s("trailing")),
     ]
     .into_iter()
+    .chain(extra.iter().cloned())
     .map(|(k, v)| (k.to_string(), v))
     .collect();
     let params = NodeParams::from_raw(&raw).unwrap();
+    let live = params.live(SamplerSpec {
+        kind: SamplerKind::Ddim,
+        num_inference_steps: 10,
+        timestep_spacing: TimestepSpacing::Trailing,
+        eta: 0.0,
+    });
     let ctx = make_context(domain, true).unwrap();
     let layout = ObsLayout {
         cameras: vec![("top".into(), 8, 8)],
         low_dim: 2,
         n_obs_steps: 2,
         action_dim: 2,
+        // a checkpoint of horizon 8 whose executed steps start at To - 1 = 1
+        bounds: Bounds {
+            max_action_steps: 7,
+            num_train_timesteps: 100,
+            action_dim: 2,
+        },
     };
-    let node = start(&ctx, &ros, &params, &layout, Box::new(Echo)).unwrap();
+    let node = start(&ctx, &ros, &params, live, &layout, Box::new(Echo)).unwrap();
     std::mem::forget(ctx); // keep the participant for the whole test process
     node
 }
