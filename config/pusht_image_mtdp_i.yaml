@@ -11,8 +11,8 @@
     timestep_spacing: leading
     seed: 0
     control_rate_hz: 10.0
-    image_topics: [/top/image_raw]
-    proprio_topic: /joint_states
+    image_topics: [top/image_raw]
+    proprio_topic: joint_states
     proprio_joint_names: [agent_x, agent_y]
     action_topic: ~/action_chunk
     action_joint_names: [action_x, action_y]

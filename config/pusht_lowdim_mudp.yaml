@@ -13,7 +13,7 @@
     keep_reference_network: false
     control_rate_hz: 10.0
     image_topics: []
-    proprio_topic: /joint_states
+    proprio_topic: joint_states
     proprio_joint_names: [kp0_x, kp0_y, kp1_x, kp1_y, kp2_x, kp2_y, kp3_x, kp3_y, kp4_x, kp4_y, kp5_x, kp5_y, kp6_x, kp6_y, kp7_x, kp7_y, kp8_x, kp8_y, agent_x, agent_y]
     action_topic: ~/action_chunk
     action_joint_names: [action_x, action_y]

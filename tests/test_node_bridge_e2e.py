@@ -40,16 +40,18 @@ def _domain_id() -> int:
 
 
 @contextmanager
-def running_node(params: str, tmp_path: Path, *extra: str) -> Iterator[dict[str, str]]:
-    """The node on `params` (+ `-p` overrides `extra`) in a domain of its own; yields its environment."""
+def running_node(params: str, tmp_path: Path, *extra: str, ros_args: tuple[str, ...] = (),
+                 domain: int | None = None) -> Iterator[dict[str, str]]:
+    """The node on `params` (+ `-p` overrides `extra`, + `ros_args`) in a domain of its own
+    (or `domain`); yields its environment."""
     if not NODE.exists():
         pytest.fail(f"{NODE} is missing: run `make setup` (or set MTDP_NODE_BIN)")
-    env = dict(os.environ, ROS_DOMAIN_ID=str(_domain_id()), ROS_LOCALHOST_ONLY="1")
-    log_path = tmp_path / "node.log"
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain or _domain_id()), ROS_LOCALHOST_ONLY="1")
+    log_path = tmp_path / f"node{abs(hash(ros_args))}.log"
     with open(log_path, "w") as log:
         proc = subprocess.Popen(
             [str(NODE), "--ros-args", "--params-file", params, "-p", "num_inference_steps:=10",
-             *[a for p in extra for a in ("-p", p)]],
+             *[a for p in extra for a in ("-p", p)], *ros_args],
             cwd=REPO,
             env=env,
             stdout=log,
@@ -115,3 +117,34 @@ def test_lockstep_on_sim_time_executes_a_chunk_at_every_step(tmp_path: Path) -> 
         assert ep["held_steps"] == 1, ep
         assert extra["rejected"] == 0 and extra["stale_chunks"] == 0, ep
         assert extra["executed_points"] == ep["steps"] - 1, ep
+
+
+def test_two_robots_in_one_domain_under_namespaces(tmp_path: Path) -> None:
+    """Two node + bridge pairs on one ROS_DOMAIN_ID, `/robot1` with Ta = 8 and `/robot2` with
+    Ta = 2, run at the same time: each bridge gets only its own node's chunks."""
+    domain = _domain_id() + 1
+    params = POLICIES["lowdim"][0]
+    with (
+        running_node(params, tmp_path, "n_action_steps:=8", ros_args=("-r", "__ns:=/robot1"), domain=domain) as env,
+        running_node(params, tmp_path, "n_action_steps:=2", ros_args=("-r", "__ns:=/robot2"), domain=domain),
+    ):
+        procs = {}
+        for ns in ("robot1", "robot2"):
+            out = tmp_path / ns
+            cmd = [sys.executable, "-m", "sim_bridge_py", "run", "--task", "pusht", "--episodes", "1",
+                   "--max-steps", str(STEPS), "--out", str(out), "--wait-for-node", "60", "--namespace", f"/{ns}"]
+            procs[ns] = (out, subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE,
+                                               stderr=subprocess.STDOUT, text=True))
+        received = {}
+        for ns, (out, proc) in procs.items():
+            log, _ = proc.communicate(timeout=300)
+            assert proc.returncode == 0, log
+            (ep,) = json.loads((out / "pusht_node_results.json").read_text())["episodes"]
+            extra = ep["extra"]
+            assert extra["reset"] == "ok" and extra["rejected"] == 0, ep
+            assert extra["executed_points"] >= STEPS // 2, ep
+            received[ns] = extra["received"]
+    # one chunk per Ta steps: /robot1 about STEPS / 8, /robot2 about STEPS / 2; chunks of the
+    # other robot would add about STEPS / 2 to /robot1's count
+    assert received["robot1"] <= STEPS // 8 + 3, received
+    assert received["robot2"] >= STEPS // 2 - 6, received

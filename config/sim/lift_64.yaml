@@ -7,11 +7,11 @@ env:
   cameras: [agentview, robot0_eye_in_hand]
   image_size: 64
   object_state: false
-topics:
-  image: "/{camera}/image_raw"      # one topic per camera, sensor_msgs/Image rgb8
-  state: /joint_states               # sensor_msgs/JointState, named positions
-  action_chunk: /mtdp_node/action_chunk   # trajectory_msgs/JointTrajectory in
-  reset_service: /mtdp_node/reset    # std_srvs/Trigger, called before each episode
+topics:   # relative names resolve under run --namespace (and ~ under --node-name)
+  image: "{camera}/image_raw"       # one topic per camera, sensor_msgs/Image rgb8
+  state: joint_states                # sensor_msgs/JointState, named positions
+  action_chunk: "~/action_chunk"   # trajectory_msgs/JointTrajectory in
+  reset_service: "~/reset"          # std_srvs/Trigger, called before each episode
   clock: /clock                      # rosgraph_msgs/Clock, only with --sim-time
 qos:
   publish: {reliable: true, depth: 5}         # reliable writers match any reader

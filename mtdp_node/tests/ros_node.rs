@@ -184,7 +184,7 @@ fn ros_node_serves_a_real_checkpoint() {
             ParameterValue::Integer(10),
             ParameterValue::Integer(8),
             ParameterValue::Double(10.0),
-            ParameterValue::String("/joint_states".into()),
+            ParameterValue::String("joint_states".into()),
             ParameterValue::String("~/action_chunk".into()),
         ]
     );

@@ -254,10 +254,10 @@ pub const PARAMS: &[ParamDoc] = &[
     param(
         "proprio_topic",
         Str,
-        "/joint_states",
+        "joint_states",
         false,
         "a topic",
-        "the low-dim observation topic",
+        "the low-dim observation topic (relative names resolve under the node's namespace)",
     ),
     param(
         "proprio_type",
@@ -723,7 +723,7 @@ impl NodeParams {
             control_rate_hz,
             n_action_steps,
             image_topics,
-            proprio_topic: topic("proprio_topic", "/joint_states")?,
+            proprio_topic: topic("proprio_topic", "joint_states")?,
             proprio_type,
             proprio_joint_names: r.strings("proprio_joint_names")?.unwrap_or_default(),
             action_topic: topic("action_topic", "~/action_chunk")?,
@@ -1153,7 +1153,7 @@ mod tests {
         let p = NodeParams::from_raw(&base).unwrap();
         assert_eq!(p.control_rate_hz, 10.0);
         assert_eq!(p.obs_max_age_s, 0.5);
-        assert_eq!(p.proprio_topic, "/joint_states");
+        assert_eq!(p.proprio_topic, "joint_states");
         assert_eq!(p.action_topic, "~/action_chunk");
         assert_eq!(p.image_qos.reliability, Reliability::BestEffort);
         assert_eq!(p.action_qos.reliability, Reliability::Reliable);

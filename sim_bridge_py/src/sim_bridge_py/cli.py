@@ -68,7 +68,7 @@ def _evaluate(args: argparse.Namespace, cfg: TaskConfig, policy: Policy, env: An
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    cfg = load_config(args.task, args.config)
+    cfg = load_config(args.task, args.config, namespace=args.namespace, node_name=args.node_name)
     if args.policy == "zero":
         env = make_env(cfg, images=args.video is not None or cfg.task == "pusht")
         return _evaluate(args, cfg, ZeroPolicy(), env, None, pace=0.0, meta={"transport": None})
@@ -171,6 +171,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speed", type=float, default=1.0, help="real-time factor (0: as fast as possible)")
     p.add_argument("--lockstep-timeout", type=float, default=0.0,
                    help="wait up to this many seconds per step for a chunk covering the step (0: never wait)")
+    p.add_argument("--namespace", default="/",
+                   help="ROS namespace of the bridge and its policy node (relative topic names resolve under it; "
+                        "run the node with -r __ns:=<the same>)")
+    p.add_argument("--node-name", default="mtdp_node", help="the policy node's name (its ~/action_chunk, ~/reset)")
     p.add_argument("--lockstep", action="store_true",
                    help="simulated time (publish /clock; run the node with use_sim_time:=true), no pacing, and "
                         "step only once the chunk for the step is in (wait up to --lockstep-timeout, default 5 s): "

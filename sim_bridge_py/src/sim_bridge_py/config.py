@@ -15,11 +15,12 @@ from .envs.base import SimEnv
 TASK_NAMES = ["pusht", "lift", "can", "square", "tool_hang", "transport"]
 
 _COMMON: dict[str, Any] = {
+    # ROS names: relative ones resolve under the namespace, `~` under the policy node
     "topics": {
-        "image": "/{camera}/image_raw",
-        "state": "/joint_states",
-        "action_chunk": "/mtdp_node/action_chunk",
-        "reset_service": "/mtdp_node/reset",
+        "image": "{camera}/image_raw",
+        "state": "joint_states",
+        "action_chunk": "~/action_chunk",
+        "reset_service": "~/reset",
         "clock": "/clock",
     },
     "qos": {
@@ -65,10 +66,23 @@ def config_dir() -> Path | None:
     return None
 
 
+def resolve_name(name: str, namespace: str = "/", node: str = "mtdp_node") -> str:
+    """A ROS name made absolute: `/x` stays, `~/x` is `<namespace>/<node>/x`, `x` is `<namespace>/x`."""
+    ns = "/" + namespace.strip("/") if namespace.strip("/") else ""
+    if name.startswith("/"):
+        return name
+    if name == "~" or name.startswith("~/"):
+        return f"{ns}/{node}{name[1:]}"
+    return f"{ns}/{name}"
+
+
 @dataclass
 class TaskConfig:
     task: str
     data: dict[str, Any]
+    # where the bridge and its policy node live (`run --namespace`, `--node-name`)
+    namespace: str = "/"
+    node_name: str = "mtdp_node"
 
     @property
     def control_rate_hz(self) -> float:
@@ -78,18 +92,23 @@ class TaskConfig:
     def max_steps(self) -> int:
         return int(self.data["max_steps"])
 
+    def resolve(self, name: str) -> str:
+        return resolve_name(name, self.namespace, self.node_name)
+
     @property
     def topics(self) -> dict[str, str]:
-        return dict(self.data["topics"])
+        """Topic and service names, absolute (the image entry keeps its `{camera}` field)."""
+        return {k: self.resolve(str(v)) for k, v in self.data["topics"].items()}
 
     def image_topic(self, camera: str) -> str:
         per_camera = self.data.get("camera_topics", {}) or {}
         if camera in per_camera:
-            return str(per_camera[camera])
-        return str(self.data["topics"]["image"]).format(camera=camera)
+            return self.resolve(str(per_camera[camera]))
+        return self.resolve(str(self.data["topics"]["image"]).format(camera=camera))
 
 
-def load_config(task: str, path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> TaskConfig:
+def load_config(task: str, path: str | Path | None = None, overrides: dict[str, Any] | None = None,
+                namespace: str = "/", node_name: str = "mtdp_node") -> TaskConfig:
     if task not in DEFAULTS:
         raise ValueError(f"unknown task {task!r}; known: {TASK_NAMES}")
     data = _merge(_COMMON, DEFAULTS[task])
@@ -106,7 +125,7 @@ def load_config(task: str, path: str | Path | None = None, overrides: dict[str, 
         data = _merge(data, {k: v for k, v in loaded.items() if k != "task"})
     if overrides:
         data = _merge(data, overrides)
-    return TaskConfig(task=task, data=data)
+    return TaskConfig(task=task, data=data, namespace=namespace, node_name=node_name)
 
 
 def make_env(cfg: TaskConfig, images: bool = True) -> SimEnv:
