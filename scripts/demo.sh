@@ -2,7 +2,8 @@
 # The main job: simulated episodes driven by the Rust policy node over ROS 2 topics.
 #   scripts/demo.sh [--task pusht|lift|...] [--model mtdp|mtdp_i|dp_transformer|...] [--obs lowdim|image]
 #                   [--episodes N] [--params FILE] [--sim-config FILE] [--out DIR] [--seed S]
-#                   [--checkpoint F] [--sampler ddpm|ddim|dpmpp --steps N] [--lockstep]
+#                   [--checkpoint F] [--sampler ddpm|ddim|dpmpp --steps N] [--lockstep] [--max-steps N]
+#                   [--node BIN]
 # --checkpoint / --sampler / --steps override the parameter file (`-p name:=value`).
 # Starts target/release/mtdp_node with config/pusht_<obs>_<model>.yaml (PushT; the image policies
 # see 64x64 frames, so --obs image defaults the bridge to config/sim/pusht_64.yaml) or
@@ -14,7 +15,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 task=pusht model=mtdp obs=lowdim episodes=3 out=out/demo params="" seed=100000
-checkpoint="" sampler="" steps="" sim_config="" lockstep=0
+checkpoint="" sampler="" steps="" sim_config="" lockstep=0 max_steps="" node=target/release/mtdp_node
 while [ $# -gt 0 ]; do
   case "$1" in
     --task) task=$2; shift 2 ;;
@@ -29,6 +30,8 @@ while [ $# -gt 0 ]; do
     --sampler) sampler=$2; shift 2 ;;
     --steps) steps=$2; shift 2 ;;
     --lockstep) lockstep=1; shift ;;
+    --max-steps) max_steps=$2; shift 2 ;;
+    --node) node=$2; shift 2 ;;
     *) echo "demo.sh: unknown option $1" >&2; exit 2 ;;
   esac
 done
@@ -47,7 +50,6 @@ if [ -n "$sim_config" ]; then
   sim_args+=(--config "$sim_config")
 fi
 [ -f "$params" ] || { echo "demo.sh: no parameter file $params (see config/)" >&2; exit 2; }
-node=target/release/mtdp_node
 py=.venv/bin/python
 [ -x "$node" ] || { echo "demo.sh: $node is missing: run make setup" >&2; exit 2; }
 [ -x "$py" ] || { echo "demo.sh: $py is missing: run make setup" >&2; exit 2; }
@@ -60,6 +62,7 @@ overrides=()
 [ -z "$checkpoint" ] || overrides+=(-p "checkpoint:=$checkpoint")
 [ -z "$sampler" ] || overrides+=(-p "sampler:=$sampler")
 [ -z "$steps" ] || overrides+=(-p "num_inference_steps:=$steps")
+[ -z "$max_steps" ] || sim_args+=(--max-steps "$max_steps")
 if [ "$lockstep" = 1 ]; then
   overrides+=(-p "use_sim_time:=true")
   sim_args+=(--lockstep)
