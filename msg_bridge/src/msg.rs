@@ -264,6 +264,133 @@ pub mod rosgraph_msgs {
     ros_type!(Clock, "rosgraph_msgs", "Clock");
 }
 
+/// lifecycle_msgs: the managed-node protocol (`~/change_state`, `~/get_state`,
+/// `~/get_available_states`, `~/get_available_transitions`, `~/transition_event`).
+pub mod lifecycle_msgs {
+    use super::*;
+
+    /// `lifecycle_msgs/State`.
+    #[derive(Serialize, Deserialize, Clone, Debug, Default, PartialEq, Eq)]
+    pub struct State {
+        pub id: u8,
+        pub label: String,
+    }
+    ros_type!(State, "lifecycle_msgs", "State");
+
+    impl State {
+        pub const PRIMARY_STATE_UNKNOWN: u8 = 0;
+        pub const PRIMARY_STATE_UNCONFIGURED: u8 = 1;
+        pub const PRIMARY_STATE_INACTIVE: u8 = 2;
+        pub const PRIMARY_STATE_ACTIVE: u8 = 3;
+        pub const PRIMARY_STATE_FINALIZED: u8 = 4;
+        pub const TRANSITION_STATE_CONFIGURING: u8 = 10;
+        pub const TRANSITION_STATE_CLEANINGUP: u8 = 11;
+        pub const TRANSITION_STATE_SHUTTINGDOWN: u8 = 12;
+        pub const TRANSITION_STATE_ACTIVATING: u8 = 13;
+        pub const TRANSITION_STATE_DEACTIVATING: u8 = 14;
+        pub const TRANSITION_STATE_ERRORPROCESSING: u8 = 15;
+    }
+
+    /// `lifecycle_msgs/Transition`.
+    #[derive(Serialize, Deserialize, Clone, Debug, Default, PartialEq, Eq)]
+    pub struct Transition {
+        pub id: u8,
+        pub label: String,
+    }
+    ros_type!(Transition, "lifecycle_msgs", "Transition");
+
+    impl Transition {
+        pub const TRANSITION_CREATE: u8 = 0;
+        pub const TRANSITION_CONFIGURE: u8 = 1;
+        pub const TRANSITION_CLEANUP: u8 = 2;
+        pub const TRANSITION_ACTIVATE: u8 = 3;
+        pub const TRANSITION_DEACTIVATE: u8 = 4;
+        pub const TRANSITION_UNCONFIGURED_SHUTDOWN: u8 = 5;
+        pub const TRANSITION_INACTIVE_SHUTDOWN: u8 = 6;
+        pub const TRANSITION_ACTIVE_SHUTDOWN: u8 = 7;
+        pub const TRANSITION_DESTROY: u8 = 8;
+    }
+
+    /// `lifecycle_msgs/TransitionDescription`.
+    #[derive(Serialize, Deserialize, Clone, Debug, Default, PartialEq, Eq)]
+    pub struct TransitionDescription {
+        pub transition: Transition,
+        pub start_state: State,
+        pub goal_state: State,
+    }
+    ros_type!(
+        TransitionDescription,
+        "lifecycle_msgs",
+        "TransitionDescription"
+    );
+
+    /// `lifecycle_msgs/TransitionEvent` (published on `~/transition_event`).
+    #[derive(Serialize, Deserialize, Clone, Debug, Default, PartialEq, Eq)]
+    pub struct TransitionEvent {
+        /// Nanoseconds.
+        pub timestamp: u64,
+        pub transition: Transition,
+        pub start_state: State,
+        pub goal_state: State,
+    }
+    ros_type!(TransitionEvent, "lifecycle_msgs", "TransitionEvent");
+
+    /// `lifecycle_msgs/ChangeState` request.
+    #[derive(Serialize, Deserialize, Clone, Debug, Default, PartialEq, Eq)]
+    pub struct ChangeStateRequest {
+        pub transition: Transition,
+    }
+    ros_type!(ChangeStateRequest, "lifecycle_msgs", "ChangeState_Request");
+
+    /// `lifecycle_msgs/ChangeState` response.
+    #[derive(Serialize, Deserialize, Clone, Debug, Default, PartialEq, Eq)]
+    pub struct ChangeStateResponse {
+        pub success: bool,
+    }
+    ros_type!(
+        ChangeStateResponse,
+        "lifecycle_msgs",
+        "ChangeState_Response"
+    );
+
+    /// The empty request of `GetState`, `GetAvailableStates` and `GetAvailableTransitions`
+    /// (one placeholder byte on the wire, as ROS 2's IDL generator gives empty structures).
+    #[derive(Serialize, Deserialize, Clone, Copy, Debug, Default, PartialEq, Eq)]
+    pub struct EmptyRequest {
+        pub structure_needs_at_least_one_member: u8,
+    }
+    ros_type!(EmptyRequest, "lifecycle_msgs", "GetState_Request");
+
+    /// `lifecycle_msgs/GetState` response.
+    #[derive(Serialize, Deserialize, Clone, Debug, Default, PartialEq, Eq)]
+    pub struct GetStateResponse {
+        pub current_state: State,
+    }
+    ros_type!(GetStateResponse, "lifecycle_msgs", "GetState_Response");
+
+    /// `lifecycle_msgs/GetAvailableStates` response.
+    #[derive(Serialize, Deserialize, Clone, Debug, Default, PartialEq, Eq)]
+    pub struct GetAvailableStatesResponse {
+        pub available_states: Vec<State>,
+    }
+    ros_type!(
+        GetAvailableStatesResponse,
+        "lifecycle_msgs",
+        "GetAvailableStates_Response"
+    );
+
+    /// `lifecycle_msgs/GetAvailableTransitions` response (also `~/get_transition_graph`).
+    #[derive(Serialize, Deserialize, Clone, Debug, Default, PartialEq, Eq)]
+    pub struct GetAvailableTransitionsResponse {
+        pub available_transitions: Vec<TransitionDescription>,
+    }
+    ros_type!(
+        GetAvailableTransitionsResponse,
+        "lifecycle_msgs",
+        "GetAvailableTransitions_Response"
+    );
+}
+
 /// std_srvs: the `Trigger` service (the node's `~/reset`).
 pub mod std_srvs {
     use super::*;
@@ -423,6 +550,22 @@ mod tests {
             },
         });
         assert_eq!(c, vec![3, 0, 0, 0, 0xf4, 1, 0, 0]);
+        // lifecycle_msgs/ChangeState request: Transition {id: u8, label: string}
+        use super::lifecycle_msgs::*;
+        let r = roundtrip(&ChangeStateRequest {
+            transition: Transition {
+                id: Transition::TRANSITION_ACTIVATE,
+                label: "activate".into(),
+            },
+        });
+        assert_eq!(&r[..8], &[3, 0, 0, 0, 9, 0, 0, 0]);
+        roundtrip(&GetAvailableTransitionsResponse {
+            available_transitions: vec![TransitionDescription::default()],
+        });
+        roundtrip(&TransitionEvent {
+            timestamp: 5,
+            ..Default::default()
+        });
     }
 
     #[test]

@@ -371,3 +371,119 @@ fn ros_loop_safety_limits() {
         "no chunk within the limits"
     );
 }
+
+/// The managed-node lifecycle over its services: with `autostart: false` the node starts
+/// unconfigured and publishes nothing; configure loads the model, activate starts publishing,
+/// deactivate stops it, cleanup frees the model; transitions not available in a state are
+/// refused; every transition is announced on `~/transition_event`.
+#[test]
+fn ros_loop_lifecycle() {
+    use msg_bridge::msg::lifecycle_msgs::*;
+    let domain = domain_for(5);
+    let node = start_node_with(domain, &[("autostart", RawValue::Bool(false))]);
+    let mut peer = Peer::new(domain);
+    let chunks = peer.collect::<JointTrajectory>("/mtdp_node/action_chunk", reliable(10));
+    let events = peer.collect::<TransitionEvent>("/mtdp_node/transition_event", reliable(10));
+    let feeder = Feeder::new(&mut peer);
+    let srv = Duration::from_secs(5);
+    let state = |peer: &mut Peer| -> u8 {
+        let r: GetStateResponse = peer
+            .call(
+                "/mtdp_node/get_state",
+                "lifecycle_msgs",
+                "GetState",
+                EmptyRequest::default(),
+                srv,
+            )
+            .expect("get_state answered");
+        r.current_state.id
+    };
+    let change = |peer: &mut Peer, id: u8, label: &str| -> bool {
+        let r: ChangeStateResponse = peer
+            .call(
+                "/mtdp_node/change_state",
+                "lifecycle_msgs",
+                "ChangeState",
+                ChangeStateRequest {
+                    transition: Transition {
+                        id,
+                        label: label.into(),
+                    },
+                },
+                srv,
+            )
+            .expect("change_state answered");
+        r.success
+    };
+    let quiet = |feeder: &Feeder, x0: f64, what: &str| {
+        let t = Instant::now();
+        feeder.run(x0, 8, 60);
+        let n = chunks_after(&chunks, t).len();
+        assert_eq!(n, 0, "{what}: {n} chunks");
+    };
+    assert_eq!(state(&mut peer), State::PRIMARY_STATE_UNCONFIGURED);
+    assert!(
+        node.shared.predictor.lock().is_none(),
+        "model loaded before configure"
+    );
+    quiet(&feeder, 0.0, "unconfigured");
+    assert!(
+        !change(&mut peer, Transition::TRANSITION_ACTIVATE, ""),
+        "activate from unconfigured"
+    );
+    assert!(change(&mut peer, Transition::TRANSITION_CONFIGURE, ""));
+    assert_eq!(state(&mut peer), State::PRIMARY_STATE_INACTIVE);
+    assert!(
+        node.shared.predictor.lock().is_some(),
+        "configure loaded no model"
+    );
+    quiet(&feeder, 100.0, "inactive");
+    let av: GetAvailableTransitionsResponse = peer
+        .call(
+            "/mtdp_node/get_available_transitions",
+            "lifecycle_msgs",
+            "GetAvailableTransitions",
+            EmptyRequest::default(),
+            srv,
+        )
+        .expect("get_available_transitions answered");
+    let labels: Vec<String> = av
+        .available_transitions
+        .iter()
+        .map(|t| t.transition.label.clone())
+        .collect();
+    assert_eq!(labels, vec!["cleanup", "activate", "shutdown"]);
+    // by label, as `ros2 lifecycle set /mtdp_node activate` may send it
+    assert!(change(&mut peer, 0, "activate"));
+    let t_active = Instant::now();
+    feeder.run(200.0, 10, 60);
+    let got = chunks_after(&chunks, t_active);
+    assert!(got.len() >= 3, "{} chunks while active", got.len());
+    // the history was cleared on activation: nothing from before it
+    assert!(got.iter().all(|c| c.points[0].positions[0] >= 200.0));
+    assert!(change(&mut peer, Transition::TRANSITION_DEACTIVATE, ""));
+    std::thread::sleep(Duration::from_millis(300));
+    quiet(&feeder, 300.0, "deactivated");
+    assert!(change(&mut peer, Transition::TRANSITION_CLEANUP, ""));
+    assert_eq!(state(&mut peer), State::PRIMARY_STATE_UNCONFIGURED);
+    assert!(
+        node.shared.predictor.lock().is_none(),
+        "cleanup kept the model"
+    );
+    std::thread::sleep(Duration::from_millis(300));
+    let ev: Vec<(u8, u8, u8)> = events
+        .lock()
+        .iter()
+        .map(|(_, e)| (e.transition.id, e.start_state.id, e.goal_state.id))
+        .collect();
+    assert_eq!(
+        ev,
+        vec![
+            (1, 1, 2), // configure: unconfigured -> inactive
+            (3, 2, 3), // activate
+            (4, 3, 2), // deactivate
+            (2, 2, 1), // cleanup
+        ],
+        "transition events"
+    );
+}

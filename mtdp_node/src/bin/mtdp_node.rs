@@ -8,10 +8,11 @@
 
 use std::process::ExitCode;
 
+use anyhow::Context as _;
 use mtdp::policy::Policy;
 use mtdp::ros::args::parse_args;
 use mtdp::ros::node::{
-    domain_id_from_env, localhost_only_from_env, make_context, start, ObsLayout,
+    domain_id_from_env, localhost_only_from_env, make_context, start, Loader, ObsLayout,
 };
 use mtdp::ros::params::{self, NodeParams};
 use mtdp::ros::policy_predictor::PolicyPredictor;
@@ -50,7 +51,9 @@ fn main() -> ExitCode {
         .with_writer(std::io::stderr)
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_env("MTDP_LOG").unwrap_or_else(|_| {
-                tracing_subscriber::EnvFilter::new("info,rustdds=error,ros2_client=error")
+                tracing_subscriber::EnvFilter::new(
+                    "info,rustdds=error,ros2_client=error,cdr_encoding=error",
+                )
             }),
         )
         .init();
@@ -85,16 +88,22 @@ fn main() -> ExitCode {
         }
         Err(e) => return config_error(e),
     };
-    let mut policy = match Policy::load_with(&params.checkpoint, Some(fast)) {
+    let keep_reference = params.keep_reference_network;
+    let load = move |path: &std::path::Path| -> mtdp::Result<Policy> {
+        let mut policy = Policy::load_with(path, Some(fast))?;
+        if !keep_reference && policy.fast_model().is_some() {
+            // the node predicts one chunk at a time: hold the weights once (the fast copy)
+            if let Err(e) = policy.release_reference_network() {
+                tracing::warn!("keeping the candle network: {e}");
+            }
+        }
+        Ok(policy)
+    };
+    // read once at start: the checkpoint's layout fixes the topics; bad checkpoints fail here
+    let policy = match load(&params.checkpoint) {
         Ok(p) => p,
         Err(e) => return config_error(format!("checkpoint {}: {e}", params.checkpoint.display())),
     };
-    if !params.keep_reference_network && policy.fast_model().is_some() {
-        // the node predicts one chunk at a time: hold the weights once (the fast copy)
-        if let Err(e) = policy.release_reference_network() {
-            tracing::warn!("keeping the candle network: {e}");
-        }
-    }
     let cfg = policy.config().clone();
     let sampler = match params.resolve(&cfg) {
         Ok(s) => s,
@@ -112,15 +121,26 @@ fn main() -> ExitCode {
         }
     };
     let live = params.live(sampler);
-    let predictor = Box::new(PolicyPredictor::new(policy));
-    let node = match start(
-        &ctx,
-        &ros,
-        &params,
-        live,
-        &ObsLayout::from_config(&cfg),
-        predictor,
-    ) {
+    let layout = ObsLayout::from_config(&cfg);
+    // configure (lifecycle) builds the predictor: from the policy read at start the first time
+    // with autostart, else by reading the checkpoint again; cleanup drops it
+    let mut first = params.autostart.then_some(policy);
+    let (path, want) = (params.checkpoint.clone(), layout.clone());
+    let loader: Loader = Box::new(move || {
+        let policy = match first.take() {
+            Some(p) => p,
+            None => load(&path).with_context(|| format!("checkpoint {}", path.display()))?,
+        };
+        if ObsLayout::from_config(policy.config()) != want {
+            anyhow::bail!(
+                "checkpoint {} changed since the node started (other cameras, dimensions or \
+                 horizon): restart the node",
+                path.display()
+            );
+        }
+        Ok(Box::new(PolicyPredictor::new(policy)))
+    });
+    let node = match start(&ctx, &ros, &params, live, &layout, loader) {
         Ok(n) => n,
         Err(e) => {
             eprintln!("mtdp_node: {e:#}");
@@ -133,7 +153,14 @@ fn main() -> ExitCode {
     }) {
         tracing::warn!("no Ctrl-C handler: {e}");
     }
-    let _ = rx.recv();
+    // until Ctrl-C / SIGTERM, or the lifecycle's shutdown transition
+    while rx.recv_timeout(std::time::Duration::from_millis(100))
+        == Err(std::sync::mpsc::RecvTimeoutError::Timeout)
+    {
+        if node.state() == mtdp::ros::lifecycle::Primary::Finalized {
+            break;
+        }
+    }
     tracing::info!("{}: shutting down", node.fqn);
     node.shutdown();
     ExitCode::SUCCESS

@@ -3,6 +3,7 @@
 //! - [`args`]: the ROS command-line grammar and parameter files;
 //! - [`params`]: the parameter set (names are a contract), validation, declared values;
 //! - [`clock`]: system time or simulated time from `/clock` (`use_sim_time`);
+//! - [`lifecycle`]: the managed-node state machine (configure, activate, ...);
 //! - [`limits`]: the safety limits on published actions (clamp or reject);
 //! - [`obs_buffer`]: the last To observation steps, matched by stamp, staleness checks;
 //! - [`worker`]: the inference thread and its schedule, behind the [`worker::ChunkPredictor`]
@@ -12,6 +13,7 @@
 
 pub mod args;
 pub mod clock;
+pub mod lifecycle;
 pub mod limits;
 pub mod node;
 pub mod obs_buffer;

@@ -28,6 +28,10 @@ use msg_bridge::convert::{
 };
 use msg_bridge::msg::builtin_interfaces::Time;
 use msg_bridge::msg::diagnostic_msgs::{DiagnosticArray, DiagnosticStatus, KeyValue};
+use msg_bridge::msg::lifecycle_msgs::{
+    ChangeStateRequest, ChangeStateResponse, EmptyRequest, GetAvailableStatesResponse,
+    GetAvailableTransitionsResponse, GetStateResponse, Transition, TransitionEvent,
+};
 use msg_bridge::msg::rosgraph_msgs::Clock;
 use msg_bridge::msg::sensor_msgs::{Image, JointState};
 use msg_bridge::msg::std_msgs::{Float32MultiArray, Header};
@@ -37,12 +41,13 @@ use msg_bridge::msg::RosType;
 
 use super::args::{resolve_name, RosArgs};
 use super::clock::{system_now_ns, NodeClock};
+use super::lifecycle::{self, Primary, Step};
 use super::obs_buffer::{ObsBuffer, Sample};
 use super::params::{Bounds, Live, NodeParams, ProprioType, Reliability, TopicQos};
 use super::worker::{self, quantile, ChunkPredictor, Shared, WindowLayout};
 
 /// What the node needs to know about the checkpoint's observation and action.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct ObsLayout {
     /// (name, height, width) per camera, in the checkpoint's order.
     pub cameras: Vec<(String, usize, usize)>,
@@ -222,6 +227,7 @@ pub struct RunningNode {
     pub shared: Arc<Shared>,
     pub clock: Arc<NodeClock>,
     pub fqn: String,
+    managed: Arc<Managed>,
     node: Arc<Mutex<Node>>,
 }
 
@@ -230,13 +236,143 @@ impl RunningNode {
         self.shared.shutdown.store(true, Ordering::Relaxed);
         self.node.lock().stop_spinner();
     }
+
+    /// The lifecycle state.
+    pub fn state(&self) -> Primary {
+        *self.managed.state.lock()
+    }
 }
 
+/// Loads the policy (the lifecycle's configure); called again after each cleanup.
+pub type Loader = Box<dyn FnMut() -> anyhow::Result<Box<dyn ChunkPredictor>> + Send>;
+
+/// The lifecycle of the node: the state, the work of each transition, the event publisher.
+struct Managed {
+    state: Mutex<Primary>,
+    shared: Arc<Shared>,
+    clock: Arc<NodeClock>,
+    loader: Mutex<Loader>,
+    events: ros2_client::Publisher<TransitionEvent>,
+    log: RateLimitedLog,
+}
+
+impl Managed {
+    /// Runs transition `req` (by id, or by label when the id is 0); returns the new state.
+    fn change(&self, req: &Transition) -> Result<Primary, String> {
+        let mut state = self.state.lock();
+        let from = *state;
+        let (transition, step, goal) = lifecycle::resolve(from, req)?;
+        let sh = &self.shared;
+        let stop = || {
+            sh.active.store(false, Ordering::Relaxed);
+            sh.buffer.lock().reset();
+            sh.wake.notify_all();
+        };
+        let result = match step {
+            Step::Configure => match (self.loader.lock())() {
+                Ok(p) => {
+                    *sh.predictor.lock() = Some(p);
+                    Ok(())
+                }
+                Err(e) => Err(format!("configure failed: {e:#}")),
+            },
+            Step::Activate => {
+                sh.buffer.lock().reset();
+                sh.active.store(true, Ordering::Relaxed);
+                sh.wake.notify_all();
+                Ok(())
+            }
+            Step::Deactivate => {
+                stop();
+                Ok(())
+            }
+            Step::Cleanup | Step::Shutdown => {
+                stop();
+                *sh.predictor.lock() = None; // frees the model
+                Ok(())
+            }
+        };
+        // a failed transition returns to where it started (rclcpp: on_* returned FAILURE)
+        let end = if result.is_ok() { goal } else { from };
+        *state = end;
+        let event = TransitionEvent {
+            timestamp: self.clock.now_ns().unwrap_or_else(system_now_ns).max(0) as u64,
+            transition,
+            start_state: from.msg(),
+            goal_state: end.msg(),
+        };
+        if let Err(e) = self.events.publish(event) {
+            tracing::warn!("transition_event: {e:?}");
+        }
+        match &result {
+            Ok(()) => self.log.log(
+                LogLevel::Info,
+                "lifecycle",
+                &format!("lifecycle: {} -> {}", from.msg().label, end.msg().label),
+            ),
+            Err(e) => self.log.log(LogLevel::Error, "lifecycle", e),
+        }
+        result.map(|()| end)
+    }
+}
+
+/// Serves service `name` (`pkg/ty`) in each request layout of `mappings`, one thread per
+/// layout; `handle` answers every request. With several layouts on one topic each server also
+/// receives the others' requests; what it cannot decode it leaves (logged at debug level).
+fn serve<Req, Resp, F>(
+    node: &mut Node,
+    name: &str,
+    (pkg, ty): (&str, &str),
+    mappings: &[ros2_client::ServiceMapping],
+    handle: F,
+) -> anyhow::Result<()>
+where
+    Req: ros2_client::Message + Clone + Send + 'static,
+    Resp: ros2_client::Message + Send + 'static,
+    F: Fn(Req) -> Resp + Send + Sync + 'static,
+{
+    let n = Name::parse(name).map_err(|e| anyhow!("service `{name}`: {e:?}"))?;
+    let q = QosProfile::publisher_default().history(History::KeepLast { depth: 10 });
+    let handle = Arc::new(handle);
+    for &mapping in mappings {
+        let server = node
+            .create_server::<Req, Resp>(
+                mapping,
+                &n,
+                &ServiceTypeName::new(pkg, ty),
+                q.clone(),
+                q.clone(),
+            )
+            .with_context(|| format!("service `{name}`"))?;
+        let (h, label) = (handle.clone(), name.to_string());
+        std::thread::Builder::new()
+            .name(format!("srv {name}"))
+            .spawn(move || loop {
+                match block_on(server.async_receive_request()) {
+                    Ok((id, req)) => {
+                        if let Err(e) = server.send_response(id, h(req)) {
+                            tracing::warn!("{label} response: {e:?}");
+                        }
+                    }
+                    Err(e) => {
+                        tracing::debug!("{label} request ({mapping:?} layout): {e:?}");
+                        std::thread::sleep(Duration::from_millis(1));
+                    }
+                }
+            })?;
+    }
+    Ok(())
+}
+
+/// Subscribes to `topic` on a thread of its own: every message goes to `on_msg`, every sample
+/// that does not decode as `T` (garbage bytes, another layout under the same type name) to
+/// `on_bad` with the reason.
 fn spawn_subscription<T, F>(
     node: &mut Node,
     topic: &str,
     q: TopicQos,
     mut on_msg: F,
+    mut on_bad: impl FnMut(String) + Send + 'static,
 ) -> anyhow::Result<()>
 where
     T: RosType + DeserializeOwned + 'static + Send,
@@ -254,8 +390,12 @@ where
         .spawn(move || loop {
             match block_on(sub.async_take()) {
                 Ok((m, _info)) => on_msg(m),
+                // one bad sample: the next one may be good, take it at once
+                Err(ros2_client::ReadError::Deserialization { reason }) => {
+                    on_bad(format!("undecodable {}: {reason}", T::NAME))
+                }
                 Err(e) => {
-                    tracing::warn!("{e:?}");
+                    on_bad(format!("{e}"));
                     std::thread::sleep(Duration::from_millis(10));
                 }
             }
@@ -263,8 +403,28 @@ where
     Ok(())
 }
 
-/// Starts the node: DDS entities, subscription threads, the worker, diagnostics and the reset
-/// service. Returns at once.
+/// The `on_bad` of a subscription to observation source `i`: counted with the source's
+/// rejections (so `/diagnostics` reports them) and logged at most once per second.
+fn count_bad(
+    rj: &Arc<Rejects>,
+    lg: &RateLimitedLog,
+    i: usize,
+    topic: &str,
+) -> impl FnMut(String) + Send + 'static {
+    let (rj, lg, topic) = (rj.clone(), lg.clone(), topic.to_string());
+    move |why: String| {
+        lg.log(
+            LogLevel::Error,
+            &topic,
+            &format!("rejected a sample on {topic}: {why}"),
+        );
+        rj.add(i, why);
+    }
+}
+
+/// Starts the node: DDS entities, subscription threads, the worker, diagnostics, the reset
+/// service and the lifecycle services. Returns at once; with `params.autostart` the node is
+/// configured (`loader` runs) and active, else unconfigured until `~/change_state`.
 ///
 /// `live`: the dynamic parameters' starting values ([`NodeParams::live`]).
 pub fn start(
@@ -273,7 +433,7 @@ pub fn start(
     params: &NodeParams,
     live: Live,
     layout: &ObsLayout,
-    predictor: Box<dyn ChunkPredictor>,
+    loader: Loader,
 ) -> anyhow::Result<RunningNode> {
     let (name, ns) = ros.node_identity("mtdp_node");
     let n_cams = layout.cameras.len();
@@ -336,9 +496,13 @@ pub fn start(
             reliability: Reliability::BestEffort,
             depth: 1,
         };
-        spawn_subscription::<Clock, _>(&mut node, &topic("/clock"), q, move |m| {
-            c.set(Time::as_nanos(&m.clock))
-        })?;
+        spawn_subscription::<Clock, _>(
+            &mut node,
+            &topic("/clock"),
+            q,
+            move |m| c.set(Time::as_nanos(&m.clock)),
+            |why| tracing::warn!("/clock: {why}"),
+        )?;
     }
     let mut source_names: Vec<String> = Vec::new();
 
@@ -355,38 +519,48 @@ pub fn start(
             clock.clone(),
         );
         let tname = t.clone();
-        spawn_subscription::<Image, _>(&mut node, &t, params.image_qos, move |m| {
-            // under sim time before the first /clock: received "at" its own stamp
-            let recv = ck.now_ns().unwrap_or_else(|| stamp_ns(&m.header));
-            let res = image_to_chw(&m, h, w)
-                .map_err(|e| e.to_string())
-                .and_then(|img| {
-                    sh.buffer
-                        .lock()
-                        .push(
-                            i,
-                            Sample {
-                                stamp_ns: stamp_ns(&m.header),
-                                recv_ns: recv,
-                                data: Arc::new(img.data),
-                            },
-                        )
-                        .map_err(|e| e.to_string())
-                });
-            match res {
-                Ok(()) => {
-                    sh.wake.notify_all();
+        let bad = count_bad(&rejects, &log, i, &t);
+        spawn_subscription::<Image, _>(
+            &mut node,
+            &t,
+            params.image_qos,
+            move |m| {
+                if !sh.active.load(Ordering::Relaxed) {
+                    return; // not active (lifecycle): observations are not taken
                 }
-                Err(e) => {
-                    lg.log(
-                        LogLevel::Error,
-                        &tname,
-                        &format!("rejected image on {tname} (camera `{cam}`): {e}"),
-                    );
-                    rj.add(i, e);
+                // under sim time before the first /clock: received "at" its own stamp
+                let recv = ck.now_ns().unwrap_or_else(|| stamp_ns(&m.header));
+                let res = image_to_chw(&m, h, w)
+                    .map_err(|e| e.to_string())
+                    .and_then(|img| {
+                        sh.buffer
+                            .lock()
+                            .push(
+                                i,
+                                Sample {
+                                    stamp_ns: stamp_ns(&m.header),
+                                    recv_ns: recv,
+                                    data: Arc::new(img.data),
+                                },
+                            )
+                            .map_err(|e| e.to_string())
+                    });
+                match res {
+                    Ok(()) => {
+                        sh.wake.notify_all();
+                    }
+                    Err(e) => {
+                        lg.log(
+                            LogLevel::Error,
+                            &tname,
+                            &format!("rejected image on {tname} (camera `{cam}`): {e}"),
+                        );
+                        rj.add(i, e);
+                    }
                 }
-            }
-        })?;
+            },
+            bad,
+        )?;
     }
     // proprio
     if has_low {
@@ -402,6 +576,9 @@ pub fn start(
         let (ck, ck2) = (clock.clone(), clock.clone());
         let tname = t.clone();
         let push = move |res: Result<(i64, Vec<f32>), String>| {
+            if !sh.active.load(Ordering::Relaxed) {
+                return; // not active (lifecycle): observations are not taken
+            }
             let res = res.and_then(|(stamp, v)| {
                 let recv = ck.now_ns().unwrap_or(stamp);
                 sh.buffer
@@ -433,13 +610,19 @@ pub fn start(
         match params.proprio_type {
             ProprioType::JointState => {
                 let push = push;
-                spawn_subscription::<JointState, _>(&mut node, &t, params.proprio_qos, move |m| {
-                    push(
-                        lowdim_from_joint_state(&m, &names, dim)
-                            .map(|v| (stamp_ns(&m.header), v))
-                            .map_err(|e| e.to_string()),
-                    )
-                })?
+                spawn_subscription::<JointState, _>(
+                    &mut node,
+                    &t,
+                    params.proprio_qos,
+                    move |m| {
+                        push(
+                            lowdim_from_joint_state(&m, &names, dim)
+                                .map(|v| (stamp_ns(&m.header), v))
+                                .map_err(|e| e.to_string()),
+                        )
+                    },
+                    count_bad(&rejects, &log, anchor, &t),
+                )?
             }
             ProprioType::Float32MultiArray => {
                 let push = push;
@@ -460,6 +643,7 @@ pub fn start(
                                 }),
                         )
                     },
+                    count_bad(&rejects, &log, anchor, &t),
                 )?
             }
         }
@@ -483,46 +667,27 @@ pub fn start(
     let diag_pub = node.create_publisher::<DiagnosticArray>(&dt, Some(dq))?;
 
     // reset service
-    let reset_name = topic("~/reset");
-    let rn = Name::parse(&reset_name).map_err(|e| anyhow!("`{reset_name}`: {e:?}"))?;
-    let sq = QosProfile::publisher_default().history(History::KeepLast { depth: 10 });
-    for mapping in params.reset_service_mapping.mappings() {
-        let server = node.create_server::<TriggerRequest, TriggerResponse>(
-            mapping,
-            &rn,
-            &ServiceTypeName::new("std_srvs", "Trigger"),
-            sq.clone(),
-            sq.clone(),
-        )?;
+    {
         let (sh, lg) = (shared.clone(), log.clone());
-        std::thread::Builder::new()
-            .name(format!("reset {mapping:?}"))
-            .spawn(move || loop {
-                match block_on(server.async_receive_request()) {
-                    Ok((id, _req)) => {
-                        sh.buffer.lock().reset();
-                        sh.wake.notify_all();
-                        lg.log(
-                            LogLevel::Info,
-                            "reset",
-                            "reset: observation history cleared",
-                        );
-                        let resp = TriggerResponse {
-                            success: true,
-                            message: "observation history cleared".into(),
-                        };
-                        if let Err(e) = server.send_response(id, resp) {
-                            tracing::warn!("reset response: {e:?}");
-                        }
-                    }
-                    Err(e) => {
-                        // with both mappings served, each server also sees (and cannot decode)
-                        // the other mapping's requests
-                        tracing::debug!("reset request ({mapping:?} mapping): {e:?}");
-                        std::thread::sleep(Duration::from_millis(1));
-                    }
+        serve::<TriggerRequest, TriggerResponse, _>(
+            &mut node,
+            &topic("~/reset"),
+            ("std_srvs", "Trigger"),
+            &params.reset_service_mapping.mappings(),
+            move |_| {
+                sh.buffer.lock().reset();
+                sh.wake.notify_all();
+                lg.log(
+                    LogLevel::Info,
+                    "reset",
+                    "reset: observation history cleared",
+                );
+                TriggerResponse {
+                    success: true,
+                    message: "observation history cleared".into(),
                 }
-            })?;
+            },
+        )?;
     }
 
     // worker
@@ -549,7 +714,7 @@ pub fn start(
         let on_error = Box::new(move |m: &str| lg.log(LogLevel::Error, "worker", m));
         std::thread::Builder::new()
             .name("inference".into())
-            .spawn(move || worker::run(sh, ck, wl, seed, predictor, publish, on_error))?;
+            .spawn(move || worker::run(sh, ck, wl, seed, publish, on_error))?;
     }
 
     // diagnostics
@@ -576,6 +741,77 @@ pub fn start(
             })?;
     }
 
+    // lifecycle: ~/change_state, ~/get_state, ~/get_available_states,
+    // ~/get_available_transitions, ~/get_transition_graph, ~/transition_event
+    let managed = {
+        let et = topic("~/transition_event");
+        let en = Name::parse(&et).map_err(|e| anyhow!("`{et}`: {e:?}"))?;
+        let eq = qos(TopicQos {
+            reliability: Reliability::Reliable,
+            depth: 10,
+        });
+        let t = node.create_topic(&en, type_name::<TransitionEvent>(), &eq)?;
+        Arc::new(Managed {
+            state: Mutex::new(Primary::Unconfigured),
+            shared: shared.clone(),
+            clock: clock.clone(),
+            loader: Mutex::new(loader),
+            events: node.create_publisher::<TransitionEvent>(&t, Some(eq))?,
+            log: log.clone(),
+        })
+    };
+    let maps = params.reset_service_mapping.mappings();
+    {
+        let m = managed.clone();
+        serve::<ChangeStateRequest, ChangeStateResponse, _>(
+            &mut node,
+            &topic("~/change_state"),
+            ("lifecycle_msgs", "ChangeState"),
+            &maps,
+            move |r| ChangeStateResponse {
+                success: m.change(&r.transition).is_ok(),
+            },
+        )?;
+        let m = managed.clone();
+        serve::<EmptyRequest, GetStateResponse, _>(
+            &mut node,
+            &topic("~/get_state"),
+            ("lifecycle_msgs", "GetState"),
+            &maps,
+            move |_| GetStateResponse {
+                current_state: m.state.lock().msg(),
+            },
+        )?;
+        serve::<EmptyRequest, GetAvailableStatesResponse, _>(
+            &mut node,
+            &topic("~/get_available_states"),
+            ("lifecycle_msgs", "GetAvailableStates"),
+            &maps,
+            |_| GetAvailableStatesResponse {
+                available_states: Primary::all_states(),
+            },
+        )?;
+        let m = managed.clone();
+        serve::<EmptyRequest, GetAvailableTransitionsResponse, _>(
+            &mut node,
+            &topic("~/get_available_transitions"),
+            ("lifecycle_msgs", "GetAvailableTransitions"),
+            &maps,
+            move |_| GetAvailableTransitionsResponse {
+                available_transitions: lifecycle::available(*m.state.lock()),
+            },
+        )?;
+        serve::<EmptyRequest, GetAvailableTransitionsResponse, _>(
+            &mut node,
+            &topic("~/get_transition_graph"),
+            ("lifecycle_msgs", "GetAvailableTransitions"),
+            &maps,
+            |_| GetAvailableTransitionsResponse {
+                available_transitions: lifecycle::graph(),
+            },
+        )?;
+    }
+
     // spinner (parameter services, discovery)
     let spinner = node.spinner().context("cannot start the spinner")?;
     std::thread::Builder::new()
@@ -590,10 +826,23 @@ pub fn start(
         "start",
         &format!("{fqn} started: chunks on {action_topic}"),
     );
+    if params.autostart {
+        for id in [
+            Transition::TRANSITION_CONFIGURE,
+            Transition::TRANSITION_ACTIVATE,
+        ] {
+            let t = Transition {
+                id,
+                label: String::new(),
+            };
+            managed.change(&t).map_err(|e| anyhow!("autostart: {e}"))?;
+        }
+    }
     Ok(RunningNode {
         shared,
         clock,
         fqn,
+        managed,
         node: Arc::new(Mutex::new(node)),
     })
 }

@@ -122,6 +122,8 @@ pub struct NodeParams {
     pub keep_reference_network: bool,
     /// Read every time from `/clock` (rosgraph_msgs/Clock) instead of the system clock.
     pub use_sim_time: bool,
+    /// Configure and activate at start (the lifecycle's transitions otherwise).
+    pub autostart: bool,
     /// `action_min`, `action_max`, `max_action_delta`, `action_limit_mode`.
     pub limits: ActionLimits,
 }
@@ -436,6 +438,14 @@ pub const PARAMS: &[ParamDoc] = &[
         "keep the candle copy of the network beside the fast one",
     ),
     param(
+        "autostart",
+        Bool,
+        "true",
+        false,
+        "",
+        "configure and activate at start (false: wait for lifecycle transitions)",
+    ),
+    param(
         "use_sim_time",
         Bool,
         "false",
@@ -694,6 +704,7 @@ impl NodeParams {
         }
         let keep_reference_network = r.boolean("keep_reference_network")?.unwrap_or(false);
         let use_sim_time = r.boolean("use_sim_time")?.unwrap_or(false);
+        let autostart = r.boolean("autostart")?.unwrap_or(true);
         let limits = ActionLimits {
             min: r.floats("action_min")?.unwrap_or_default(),
             max: r.floats("action_max")?.unwrap_or_default(),
@@ -713,6 +724,7 @@ impl NodeParams {
             threads,
             keep_reference_network,
             use_sim_time,
+            autostart,
             limits,
             reset_service_mapping,
             checkpoint,
@@ -848,6 +860,7 @@ impl NodeParams {
                 P::Boolean(self.keep_reference_network),
             ),
             ("use_sim_time", P::Boolean(self.use_sim_time)),
+            ("autostart", P::Boolean(self.autostart)),
             ("action_min", P::DoubleArray(self.limits.min.clone())),
             ("action_max", P::DoubleArray(self.limits.max.clone())),
             (

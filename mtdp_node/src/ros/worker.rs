@@ -133,6 +133,10 @@ pub struct Shared {
     pub buffer: Mutex<ObsBuffer>,
     /// The dynamic parameters, read at the start of every chunk.
     pub live: Mutex<Live>,
+    /// The loaded policy (`None`: unconfigured, the model is not in memory).
+    pub predictor: Mutex<Option<Box<dyn ChunkPredictor>>>,
+    /// Lifecycle state active: observations are taken and chunks published.
+    pub active: AtomicBool,
     pub wake: Condvar,
     pub stats: Mutex<Stats>,
     pub shutdown: AtomicBool,
@@ -143,6 +147,8 @@ impl Shared {
         Arc::new(Self {
             buffer: Mutex::new(buffer),
             live: Mutex::new(live),
+            predictor: Mutex::new(None),
+            active: AtomicBool::new(false),
             wake: Condvar::new(),
             stats: Mutex::new(Stats::default()),
             shutdown: AtomicBool::new(false),
@@ -153,14 +159,14 @@ impl Shared {
 /// Publishes a chunk (the DDS side).
 pub type PublishFn = Box<dyn FnMut(&Chunk) -> anyhow::Result<()> + Send>;
 
-/// Runs the worker loop until `shared.shutdown` is set. Every time it reads (observation
-/// ages, boundaries, stamps) is on `clock`; inference latencies are wall time.
+/// Runs the worker loop until `shared.shutdown` is set; it computes and publishes chunks while
+/// `shared.active` is set and a predictor is loaded. Every time it reads (observation ages,
+/// boundaries, stamps) is on `clock`; inference latencies are wall time.
 pub fn run(
     shared: Arc<Shared>,
     clock: Arc<NodeClock>,
     layout: WindowLayout,
     seed: u64,
-    mut predictor: Box<dyn ChunkPredictor>,
     mut publish: PublishFn,
     mut on_error: Box<dyn FnMut(&str) + Send>,
 ) {
@@ -172,6 +178,13 @@ pub fn run(
     // the last action published (the change bound of the safety limits starts from it)
     let mut last_action: Option<Vec<f32>> = None;
     while !shared.shutdown.load(Ordering::Relaxed) {
+        if !shared.active.load(Ordering::Relaxed) {
+            // inactive (lifecycle): the chain ends, the next activation starts a new one
+            (boundary, last_action) = (None, None);
+            let mut buf = shared.buffer.lock();
+            shared.wake.wait_for(&mut buf, Duration::from_millis(20));
+            continue;
+        }
         // under sim time, the observations there at the moment the chunk was due to start
         let mut cutoff = i64::MAX;
         let Some(now) = clock.now_ns() else {
@@ -234,14 +247,24 @@ pub fn run(
             sampler: live.sampler.clone(),
         };
         let t0 = std::time::Instant::now();
-        let result = predictor.predict(&obs, &req);
+        let result = match shared.predictor.lock().as_mut() {
+            Some(p) => p.predict(&obs, &req),
+            None => {
+                // cleaned up while active would be a bug of the lifecycle; wait for a model
+                std::thread::sleep(Duration::from_millis(20));
+                continue;
+            }
+        };
         let t1 = clock.now_ns().unwrap_or(now);
         {
             let mut st = shared.stats.lock();
             push_bounded(&mut st.inference_s, t0.elapsed().as_secs_f64());
         }
-        if shared.buffer.lock().generation() != window.generation {
-            continue; // reset while predicting: this chunk belongs to the previous episode
+        if shared.buffer.lock().generation() != window.generation
+            || !shared.active.load(Ordering::Relaxed)
+        {
+            // reset (or deactivated) while predicting: this chunk belongs to the past
+            continue;
         }
         let mut actions = match result {
             Ok(a) if !a.is_empty() && a.len() % ta == 0 => a,
@@ -343,6 +366,11 @@ mod tests {
         }
     }
 
+    fn activate(shared: &Shared, p: impl ChunkPredictor + 'static) {
+        *shared.predictor.lock() = Some(Box::new(p));
+        shared.active.store(true, Ordering::Relaxed);
+    }
+
     /// Ta actions every `period_ns`, no limits.
     fn live(ta: usize, period_ns: i64) -> Live {
         Live {
@@ -376,6 +404,12 @@ mod tests {
         let out = Arc::new(Mutex::new(Vec::new()));
         let stop = Arc::new(AtomicBool::new(false));
         let (s2, o2) = (shared.clone(), out.clone());
+        activate(
+            &shared,
+            Summer {
+                sleep: Duration::from_millis(infer_ms),
+            },
+        );
         let worker = std::thread::spawn(move || {
             run(
                 s2,
@@ -385,9 +419,6 @@ mod tests {
                     has_low_dim: true,
                 },
                 0,
-                Box::new(Summer {
-                    sleep: Duration::from_millis(infer_ms),
-                }),
                 Box::new(move |c| {
                     o2.lock().push(c.clone());
                     Ok(())
@@ -446,6 +477,13 @@ mod tests {
         let clock = Arc::new(NodeClock::simulated());
         let out = Arc::new(Mutex::new(Vec::<Chunk>::new()));
         let (s2, c2, o2) = (shared.clone(), clock.clone(), out.clone());
+        // inference 3 control periods long (in wall time)
+        activate(
+            &shared,
+            Summer {
+                sleep: Duration::from_millis(60),
+            },
+        );
         let worker = std::thread::spawn(move || {
             run(
                 s2,
@@ -455,10 +493,6 @@ mod tests {
                     has_low_dim: true,
                 },
                 0,
-                // inference 3 control periods long (in wall time)
-                Box::new(Summer {
-                    sleep: Duration::from_millis(60),
-                }),
                 Box::new(move |c| {
                     o2.lock().push(c.clone());
                     Ok(())

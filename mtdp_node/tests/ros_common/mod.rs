@@ -26,7 +26,7 @@ use msg_bridge::msg::trajectory_msgs::JointTrajectory;
 use msg_bridge::msg::RosType;
 use mtdp::diffusion::{SamplerKind, SamplerSpec, TimestepSpacing};
 use mtdp::ros::args::{parse_args, RawValue};
-use mtdp::ros::node::{make_context, start, ObsLayout, RunningNode};
+use mtdp::ros::node::{make_context, start, Loader, ObsLayout, RunningNode};
 use mtdp::ros::params::Bounds;
 use mtdp::ros::params::NodeParams;
 use mtdp::ros::worker::{ChunkPredictor, ChunkRequest, ObsWindow};
@@ -305,7 +305,8 @@ pub fn start_node_with(domain: u16, extra: &[(&str, RawValue)]) -> RunningNode {
             action_dim: 2,
         },
     };
-    let node = start(&ctx, &ros, &params, live, &layout, Box::new(Echo)).unwrap();
+    let loader: Loader = Box::new(|| Ok(Box::new(Echo) as Box<dyn ChunkPredictor>));
+    let node = start(&ctx, &ros, &params, live, &layout, loader).unwrap();
     std::mem::forget(ctx); // keep the participant for the whole test process
     node
 }
