@@ -7,7 +7,7 @@ import logging
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import IO, Any, Protocol
 
 import numpy as np
 
@@ -159,6 +159,10 @@ class NodePolicy:
                 self._drain()
         return self.executor.action_at(stamp_ns)
 
+    def executed_chunk(self) -> tuple[int, str] | None:
+        """(header stamp ns, frame_id) of the chunk the last `act` action came from; None: held."""
+        return self.executor.last_executed
+
     def end_episode(self) -> dict[str, Any]:
         s = asdict(self.executor.stats)
         d = {k: s[k] - self._stats0[k] for k in s if isinstance(s[k], int)}
@@ -167,6 +171,32 @@ class NodePolicy:
         if self.lockstep_timeout_s > 0:
             d["lockstep_timeouts"] = self.lockstep_timeouts
         return d
+
+
+class StepTrace:
+    """`run --trace FILE`: one JSON line per control step, flushed at once (a killed bridge leaves
+    every step it ran): `wall_ns` (`time.time_ns()` once the step's action is chosen), `stamp_ns`
+    (the step's stamp), `episode`, `step` (index in the episode), `held` (no action: hold still),
+    `chunk_stamp_ns` / `chunk_frame_id` (header of the chunk the executed action came from, or
+    null)."""
+
+    def __init__(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+        self._f: IO[str] | None = open(path, "w")  # noqa: SIM115 - closed by close()
+
+    def record(self, stamp_ns: int, episode: int, step: int, held: bool, chunk: tuple[int, str] | None) -> None:
+        if self._f is None:
+            return
+        line = {"wall_ns": time.time_ns(), "stamp_ns": stamp_ns, "episode": episode, "step": step, "held": held,
+                "chunk_stamp_ns": chunk[0] if chunk else None, "chunk_frame_id": chunk[1] if chunk else None}
+        self._f.write(json.dumps(line) + "\n")
+        self._f.flush()
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.close()
+            self._f = None
 
 
 @dataclass
@@ -192,8 +222,10 @@ def run_episode(
     pace: float = 0.0,
     frames: list[np.ndarray] | None = None,
     recorder: Any = None,
+    trace: StepTrace | None = None,
 ) -> EpisodeResult:
-    """One episode; `pace` = real-time factor for sleeping between steps (0: as fast as possible)."""
+    """One episode; `pace` = real-time factor for sleeping between steps (0: as fast as possible);
+    `trace`: a line per step (the executed chunk from the policy's `executed_chunk()`, if any)."""
     period_s = 1.0 / env.control_rate_hz
     clock = clock or Clock(sim_time=True, period_ns=int(round(period_s * 1e9)))
     t_start = time.monotonic()
@@ -212,6 +244,10 @@ def run_episode(
     for _ in range(max_steps):
         stamp = clock.now_ns()
         action = policy.act(env, obs, stamp)
+        if trace is not None:
+            source = getattr(policy, "executed_chunk", None)
+            chunk = source() if source is not None and action is not None else None
+            trace.record(stamp, episode, steps, action is None, chunk)
         if action is None:
             action = env.hold_action()
             held += 1

@@ -25,6 +25,7 @@ class _Chunk:
     stamp_ns: int
     times_ns: np.ndarray  # absolute due times (T,)
     actions: np.ndarray  # (T, D) in the executor's action order
+    frame_id: str = ""
 
 
 @dataclass
@@ -54,10 +55,13 @@ class ChunkExecutor:
         self._current: _Chunk | None = None
         self._pending: list[_Chunk] = []  # accepted, first point not due yet (sorted by stamp)
         self.stats = ChunkStats()
+        # (header stamp, frame_id) of the chunk the last `action_at` action came from; None: held
+        self.last_executed: tuple[int, str] | None = None
 
     def reset(self) -> None:
         self._current = None
         self._pending = []
+        self.last_executed = None
 
     def check(self, msg: TrajectoryData) -> tuple[np.ndarray | None, str | None]:
         """(actions in executor order, None) or (None, rejection reason)."""
@@ -97,7 +101,7 @@ class ChunkExecutor:
             self._log.info("ignored action chunk with stamp %d <= newest %d", msg.stamp_ns, newest)
             return None
         self.stats.accepted += 1
-        self._pending.append(_Chunk(msg.stamp_ns, msg.point_times_ns(), actions))
+        self._pending.append(_Chunk(msg.stamp_ns, msg.point_times_ns(), actions, msg.frame_id))
         return None
 
     def action_at(self, now_ns: int) -> np.ndarray | None:
@@ -107,6 +111,7 @@ class ChunkExecutor:
             self._current = max(due, key=lambda c: c.stamp_ns)
             self._pending = [c for c in self._pending if c.stamp_ns > self._current.stamp_ns]
         cur = self._current
+        self.last_executed = None
         if cur is None:
             return None
         idx = np.nonzero(cur.times_ns >= now_ns - self.tolerance_ns)[0]
@@ -114,6 +119,7 @@ class ChunkExecutor:
             self._current = None  # exhausted
             return None
         self.stats.executed_points += 1
+        self.last_executed = (cur.stamp_ns, cur.frame_id)
         return cur.actions[int(idx[0])].copy()
 
     def has_action_at(self, now_ns: int) -> bool:

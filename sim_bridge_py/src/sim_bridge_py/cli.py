@@ -5,17 +5,38 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .bridge import Clock, NodePolicy, Policy, ZeroPolicy, format_table, run_episode, write_results, write_video
+from .bridge import (
+    Clock,
+    NodePolicy,
+    Policy,
+    StepTrace,
+    ZeroPolicy,
+    format_table,
+    run_episode,
+    write_results,
+    write_video,
+)
 from .config import TASK_NAMES, TaskConfig, load_config, make_env
 
 log = logging.getLogger("sim_bridge")
+
+
+class Terminated(Exception):
+    """SIGTERM arrived: unwind (the `finally` blocks flush the trace and close the transport)."""
+
+
+def _on_sigterm(signum: int, frame: object) -> None:
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second one must not interrupt the clean-up
+    raise Terminated(f"signal {signum}")
 
 
 def _parse_episode_list(text: str | None, n: int) -> set[int]:
@@ -40,7 +61,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def _evaluate(args: argparse.Namespace, cfg: TaskConfig, policy: Policy, env: Any, clock: Clock | None,
-              pace: float, meta: dict[str, Any]) -> int:
+              pace: float, meta: dict[str, Any], trace: StepTrace | None = None) -> int:
     n = args.episodes if args.episodes is not None else int(cfg.data["eval"]["n_episodes"])
     start = args.seed if args.seed is not None else int(cfg.data["eval"]["start_seed"])
     max_steps = args.max_steps or cfg.max_steps
@@ -50,7 +71,7 @@ def _evaluate(args: argparse.Namespace, cfg: TaskConfig, policy: Policy, env: An
     for ep in range(n):
         frames: list[np.ndarray] | None = [] if ep in video_eps else None
         r = run_episode(env, policy, seed=start + ep, episode=ep, max_steps=max_steps, clock=clock, pace=pace,
-                        frames=frames)
+                        frames=frames, trace=trace)
         results.append(r)
         cov = f" max_cov={r.max_coverage:.3f}" if r.max_coverage is not None else ""
         log.info("episode %d seed %d: success=%s steps=%d max_reward=%.3f%s held=%d (%.1fs)", ep, r.seed,
@@ -71,7 +92,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     cfg = load_config(args.task, args.config, namespace=args.namespace, node_name=args.node_name)
     if args.policy == "zero":
         env = make_env(cfg, images=args.video is not None or cfg.task == "pusht")
-        return _evaluate(args, cfg, ZeroPolicy(), env, None, pace=0.0, meta={"transport": None})
+        zero_trace = StepTrace(Path(args.trace)) if args.trace else None
+        try:
+            return _evaluate(args, cfg, ZeroPolicy(), env, None, pace=0.0, meta={"transport": None}, trace=zero_trace)
+        finally:
+            if zero_trace is not None:
+                zero_trace.close()
     from .transport import make_transport
 
     env = make_env(cfg, images=True)
@@ -91,10 +117,14 @@ def cmd_run(args: argparse.Namespace) -> int:
         while time.monotonic() < deadline and policy.chunk_sub.matched_count() == 0:
             time.sleep(0.05)
         log.info("action chunk writers matched: %d", policy.chunk_sub.matched_count())
+    trace = StepTrace(Path(args.trace)) if args.trace else None
     try:
         return _evaluate(args, cfg, policy, env, clock, pace=pace,
-                         meta={"transport": transport.name, "sim_time": sim_time, "lockstep": args.lockstep})
+                         meta={"transport": transport.name, "sim_time": sim_time, "lockstep": args.lockstep},
+                         trace=trace)
     finally:
+        if trace is not None:
+            trace.close()
         transport.close()
 
 
@@ -183,6 +213,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the policy's n_obs_steps: lockstep waits from step n_obs_steps - 1 of an episode on")
     p.add_argument("--wait-for-node", type=float, default=0.0, help="wait up to N s for a chunk writer first")
     p.add_argument("--no-reset", action="store_true", help="do not call the node's reset service")
+    p.add_argument("--trace", default=None, metavar="FILE",
+                   help="JSON lines, one per control step: wall_ns, stamp_ns, episode, step, held, chunk_stamp_ns "
+                        "and chunk_frame_id of the executed action's chunk (null when held)")
     p.set_defaults(func=cmd_run)
 
     p = sp.add_parser("expert-eval", help="success rate of the scripted expert (no DDS)")
@@ -224,8 +257,17 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     for noisy in ("robosuite", "OpenGL"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
+    # SIGTERM: stop at once, unwinding (trace flushed, transport closed); exit status 128 + 15
+    in_main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _on_sigterm) if in_main else None
     try:
         return int(args.func(args))
     except NotImplementedError as e:
         log.error("%s", e)
         return 2
+    except Terminated as e:
+        log.warning("terminated (%s): stopped cleanly", e)
+        return 128 + signal.SIGTERM
+    finally:
+        if in_main:
+            signal.signal(signal.SIGTERM, previous)
