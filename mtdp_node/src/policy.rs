@@ -223,7 +223,7 @@ impl Policy {
     }
 
     /// [`Self::load`] with the fast path built as `fast` says (default:
-    /// [`crate::fast::FastOptions::from_env`]).
+    /// [`crate::fast::FastOptions::default`]).
     pub fn load_with(path: &Path, fast: Option<crate::fast::FastOptions>) -> Result<Self> {
         let ck = Checkpoint::load(path, &Device::Cpu)?;
         Self::from_checkpoint_with(ck, path, fast)
@@ -255,21 +255,18 @@ impl Policy {
 
     /// Copies the network into the batch-1 fast path ([`crate::fast`]) used by
     /// [`Self::sample_actions`] at batch 1, built as `opts` says (default:
-    /// [`crate::fast::FastOptions::from_env`]). Returns whether the network has one; does
-    /// nothing when `MTDP_FAST=0`. Only for policies whose weights no longer change: a trainable
+    /// [`crate::fast::FastOptions::default`]). Returns whether the network has one; does
+    /// nothing when `opts.enabled` is false. Only for policies whose weights no longer change: a trainable
     /// policy keeps the candle path.
     pub fn enable_fast_path(&mut self, opts: Option<crate::fast::FastOptions>) -> Result<bool> {
         if self.reference_released() {
             return Err(Error::config(RELEASED_NO_REBUILD));
         }
-        if !crate::fast::enabled() {
+        let opts = opts.unwrap_or_default();
+        if !opts.enabled {
             self.fast = None;
             return Ok(false);
         }
-        let opts = match opts {
-            Some(o) => o,
-            None => crate::fast::FastOptions::from_env()?,
-        };
         let opts = opts.with_threads(opts.threads);
         self.fast = self.model.fast(&opts)?;
         self.fast_opts = self.fast.as_ref().map(|_| opts);
@@ -294,7 +291,7 @@ impl Policy {
     pub fn release_reference_network(&mut self) -> Result<()> {
         if self.fast.is_none() {
             return Err(Error::config(
-                "no fast copy of the network (MTDP_FAST=0?): the candle network is kept",
+                "no fast copy of the network (fast path disabled?): the candle network is kept",
             ));
         }
         self.model = Box::new(Released);

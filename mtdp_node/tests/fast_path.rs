@@ -28,7 +28,11 @@ fn random_policy(cfg: PolicyConfig, seed: u64, threads: usize) -> Policy {
 }
 
 fn fast_opts(threads: usize, weights: WeightPrecision) -> FastOptions {
-    FastOptions { threads, weights }
+    FastOptions {
+        threads,
+        weights,
+        ..Default::default()
+    }
 }
 
 fn random_policy_with(cfg: PolicyConfig, seed: u64, fast: FastOptions) -> Policy {
@@ -296,4 +300,55 @@ fn releasing_the_candle_network_keeps_batch_one_serving() {
     assert!(policy
         .enable_fast_path(Some(fast_opts(1, WeightPrecision::F32)))
         .is_err());
+}
+
+/// Every dense-layer kernel this CPU runs (AVX-512, AVX2, portable; chosen through
+/// [`FastOptions::kernels`], never the environment) gives the candle chunk, and
+/// `enabled: false` builds no fast copy.
+#[test]
+fn every_kernel_isa_matches_candle() {
+    use mtdp::fast::KernelIsa;
+    let dev = Device::Cpu;
+    let isas: Vec<KernelIsa> = [KernelIsa::Avx512, KernelIsa::Avx2, KernelIsa::Portable]
+        .into_iter()
+        .filter(|i| i.available())
+        .collect();
+    eprintln!("kernels on this machine: {isas:?}");
+    for (name, cfg) in configs().into_iter().step_by(2) {
+        let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(5);
+        let cond = randn(&mut rng, &[1, cfg.n_obs_steps, cfg.obs.feature_dim()], &dev).unwrap();
+        let opts = PredictOptions {
+            sampler: Some(SamplerSpec {
+                kind: SamplerKind::Ddim,
+                num_inference_steps: 4,
+                timestep_spacing: TimestepSpacing::Trailing,
+                eta: 0.0,
+            }),
+            seed: 9,
+            init_noise: None,
+        };
+        let mut policy = random_policy(cfg.clone(), 11, 1);
+        policy.disable_fast_path();
+        let slow = policy.sample_actions(&cond, &opts).unwrap().action_pred;
+        let b = slow.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        for &isa in &isas {
+            let fast = FastOptions {
+                kernels: Some(isa),
+                ..fast_opts(2, WeightPrecision::F32)
+            };
+            assert!(policy.enable_fast_path(Some(fast)).unwrap());
+            let a = policy.sample_actions(&cond, &opts).unwrap().action_pred;
+            let err = max_abs(&a.flatten_all().unwrap().to_vec1::<f32>().unwrap(), &b);
+            assert!(err <= 1e-4, "{name} [{isa:?}]: chunks differ by {err}");
+        }
+        let off = FastOptions {
+            enabled: false,
+            ..fast_opts(1, WeightPrecision::F32)
+        };
+        assert!(!policy.enable_fast_path(Some(off)).unwrap());
+        assert!(
+            policy.fast_model().is_none(),
+            "{name}: a fast copy with enabled: false"
+        );
+    }
 }

@@ -435,7 +435,7 @@ fn predict(
     sampler: &SamplerArgs,
     seed: u64,
 ) -> Result<()> {
-    let policy = Policy::load(ckpt)?;
+    let policy = Policy::load_with(ckpt, Some(mtdp::fast::FastOptions::from_env()?))?;
     let cfg = policy.config().clone();
     let ts = candle_core::safetensors::load(input, &Device::Cpu)
         .with_context(|| format!("reading {}", input.display()))?;
@@ -527,13 +527,14 @@ fn bench(a: &BenchArgs) -> Result<()> {
             bail!("give --model <family[:variant]> (with --preset) or --checkpoint <file>")
         }
     };
+    // the fast path as the environment (MTDP_FAST, MTDP_THREADS, MTDP_ISA) and --weights say
+    let mut opts = mtdp::fast::FastOptions::from_env()?;
     if let Some(w) = &a.weights {
-        let mut opts = mtdp::fast::FastOptions::from_env()?;
         opts.weights = w.parse().context("--weights")?;
-        if policy.fast_options().map(|o| o.weights) != Some(opts.weights) {
-            policy.disable_fast_path();
-            policy.enable_fast_path(Some(opts))?;
-        }
+    }
+    if policy.fast_options() != Some(opts) {
+        policy.disable_fast_path();
+        policy.enable_fast_path(Some(opts))?;
     }
     let spec = a.sampler.resolve(&policy.config().sampler)?;
     let mut r = mtdp::bench::run(&policy, &name, &spec, a.runs, a.warmup)?;

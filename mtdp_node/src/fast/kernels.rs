@@ -409,7 +409,7 @@ mod speed {
     }
 
     /// `cargo test --release -p mtdp_node --lib fast::kernels::speed -- --ignored --nocapture`
-    /// (`MTDP_ISA=avx2` or `portable` for the other kernels).
+    /// (this CPU's best kernels; `fast_path` tests compare them with the others).
     #[test]
     #[ignore]
     fn kernel_speed() {

@@ -87,7 +87,7 @@ impl FLinear {
         let w = self.w.panels();
         let b = self.b.as_deref();
         let out = OutPtr(y.as_mut_ptr());
-        let isa = packed::Isa::detect();
+        let isa = pool.isa();
         // Parts of whole panel pairs; two per thread, so that a thread that starts late is
         // made up for.
         let unit = 2 * packed::NR;

@@ -8,12 +8,13 @@
 //! kernels split across a small spinning thread pool, every buffer allocated once per chunk,
 //! and the work that does not depend on the timestep done once per chunk (see
 //! [`transformer`]). The candle modules stay the reference: the tests require both paths to
-//! agree (`tests/fast_path.rs`), and `MTDP_FAST=0` switches the fast path off.
+//! agree (`tests/fast_path.rs`); [`FastOptions::enabled`] switches the fast path off.
 
 mod buffer;
 pub mod kernels;
 mod layers;
 mod packed;
+pub use packed::Isa as KernelIsa;
 pub mod pool;
 pub mod transformer;
 pub mod unet;
@@ -57,28 +58,60 @@ impl std::str::FromStr for WeightPrecision {
     }
 }
 
-/// How the fast copy of a network is built.
+/// How the fast copy of a network is built. The library never reads these from the
+/// environment; [`FastOptions::from_env`] is for binaries.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct FastOptions {
     /// Threads the dense layers are split across.
     pub threads: usize,
     pub weights: WeightPrecision,
+    /// `false`: no fast copy; every forward runs the candle modules.
+    pub enabled: bool,
+    /// The dense-layer kernels (`None`: the best of this CPU; a lesser one to compare with,
+    /// the best one where the CPU lacks it).
+    pub kernels: Option<KernelIsa>,
 }
 
 impl FastOptions {
-    /// Threads from [`default_threads`]; weights from `MTDP_WEIGHTS` (`f32`, the default, or
-    /// `f16`).
+    /// The defaults with what the environment says: `MTDP_THREADS` (else `RAYON_NUM_THREADS`)
+    /// threads, `MTDP_WEIGHTS` (`f32` or `f16`), `MTDP_FAST=0` (no fast path), `MTDP_ISA`
+    /// (`avx512`, `avx2`, `portable`). For binaries; an unparsable value is an error naming
+    /// the variable.
     pub fn from_env() -> Result<Self> {
-        let weights = match std::env::var("MTDP_WEIGHTS") {
-            Ok(v) if !v.trim().is_empty() => v
+        let var = |k: &str| std::env::var(k).ok().filter(|v| !v.trim().is_empty());
+        let mut o = Self::default();
+        if let Some(v) = var("MTDP_WEIGHTS") {
+            o.weights = v
+                .trim()
                 .parse()
-                .map_err(|e: crate::Error| crate::Error::config(format!("MTDP_WEIGHTS: {e}")))?,
-            _ => WeightPrecision::F32,
-        };
-        Ok(Self {
-            threads: default_threads(),
-            weights,
-        })
+                .map_err(|e: crate::Error| crate::Error::config(format!("MTDP_WEIGHTS: {e}")))?;
+        }
+        for k in ["MTDP_THREADS", "RAYON_NUM_THREADS"] {
+            if let Some(v) = var(k) {
+                match v.trim().parse::<usize>() {
+                    Ok(n) if n > 0 => {
+                        o.threads = n;
+                        break;
+                    }
+                    _ => {
+                        return Err(crate::Error::config(format!(
+                            "{k} = `{v}`: expected a positive number of threads"
+                        )))
+                    }
+                }
+            }
+        }
+        if let Some(v) = var("MTDP_FAST") {
+            o.enabled = !matches!(v.trim(), "0" | "off" | "false");
+        }
+        if let Some(v) = var("MTDP_ISA") {
+            o.kernels = Some(KernelIsa::parse(v.trim()).ok_or_else(|| {
+                crate::Error::config(format!(
+                    "MTDP_ISA = `{v}`: expected avx512, avx2 or portable"
+                ))
+            })?);
+        }
+        Ok(o)
     }
 
     pub fn with_threads(self, threads: usize) -> Self {
@@ -94,6 +127,8 @@ impl Default for FastOptions {
         Self {
             threads: default_threads(),
             weights: WeightPrecision::F32,
+            enabled: true,
+            kernels: None,
         }
     }
 }
@@ -114,24 +149,10 @@ pub trait FastSession {
     fn forward(&mut self, sample: &[f32], t: f32, out: &mut [f32]) -> Result<()>;
 }
 
-/// Threads of the fast path: `MTDP_THREADS`, else `RAYON_NUM_THREADS`, else the available
-/// cores up to 4 (more do not pay at batch 1).
+/// Threads of the fast path by default: the available cores up to 4 (more do not pay at
+/// batch 1).
 pub fn default_threads() -> usize {
-    ["MTDP_THREADS", "RAYON_NUM_THREADS"]
-        .iter()
-        .find_map(|k| std::env::var(k).ok()?.trim().parse::<usize>().ok())
-        .filter(|&n| n > 0)
-        .unwrap_or_else(|| {
-            std::thread::available_parallelism()
-                .map(|n| n.get().min(4))
-                .unwrap_or(1)
-        })
-}
-
-/// Whether the fast path may be used (`MTDP_FAST=0` turns it off).
-pub fn enabled() -> bool {
-    !matches!(
-        std::env::var("MTDP_FAST").as_deref(),
-        Ok("0") | Ok("off") | Ok("false")
-    )
+    std::thread::available_parallelism()
+        .map(|n| n.get().min(4))
+        .unwrap_or(1)
 }

@@ -73,21 +73,25 @@ pub enum Isa {
 }
 
 impl Isa {
-    /// The best kernel this CPU runs (checked once). `MTDP_ISA=avx2` or `portable` caps it.
+    /// The best kernel this CPU runs (checked once).
     pub fn detect() -> Self {
         static ISA: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
-        *ISA.get_or_init(|| {
-            let want = match std::env::var("MTDP_ISA").as_deref() {
-                Ok("portable") => Self::Portable,
-                Ok("avx2") => Self::Avx2,
-                _ => Self::best(),
-            };
-            if want.available() {
-                want
-            } else {
-                Self::best()
-            }
-        })
+        *ISA.get_or_init(Self::best)
+    }
+
+    /// `want` where this CPU runs it, else the best kernel it has (`None`: the best).
+    pub fn choose(want: Option<Self>) -> Self {
+        want.filter(|w| w.available()).unwrap_or_else(Self::detect)
+    }
+
+    /// `avx512`, `avx2` or `portable`.
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "avx512" => Some(Self::Avx512),
+            "avx2" => Some(Self::Avx2),
+            "portable" => Some(Self::Portable),
+            _ => None,
+        }
     }
 
     fn best() -> Self {

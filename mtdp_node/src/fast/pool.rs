@@ -76,6 +76,8 @@ impl Shared {
 /// The pool: `threads - 1` workers plus the calling thread.
 pub struct Pool {
     shared: Arc<Shared>,
+    /// The dense-layer kernels the pool's rounds run.
+    isa: super::KernelIsa,
     workers: Vec<JoinHandle<()>>,
     /// Serialises rounds (one policy may be shared by several threads) and counts epochs.
     round: Mutex<u64>,
@@ -108,9 +110,21 @@ impl Pool {
             .unwrap_or_default();
         Self {
             shared,
+            isa: super::KernelIsa::detect(),
             workers,
             round: Mutex::new(0),
         }
+    }
+
+    /// The same pool running the kernels `want` chooses ([`super::KernelIsa::choose`]).
+    pub fn with_kernels(mut self, want: Option<super::KernelIsa>) -> Self {
+        self.isa = super::KernelIsa::choose(want);
+        self
+    }
+
+    /// The dense-layer kernels.
+    pub fn isa(&self) -> super::KernelIsa {
+        self.isa
     }
 
     /// Threads taking part in a round (workers that started, plus the caller).

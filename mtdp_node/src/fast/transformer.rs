@@ -273,7 +273,7 @@ impl FastDpTransformer {
                 .collect::<Result<_>>()?,
             ln_f: FLayerNorm::from(&m.ln_f, n)?,
             head: FLinear::from(&m.head, p)?,
-            pool: Pool::new(opts.threads),
+            pool: Pool::new(opts.threads).with_kernels(opts.kernels),
         }))
     }
 }
@@ -455,7 +455,7 @@ impl FastMtdp {
             cond_proj: FLinear::from(&m.cond_proj, p)?,
             blocks: mod_blocks(&m.blocks, n, p)?,
             fin: FFinal::from(&m.final_layer, p)?,
-            pool: Pool::new(opts.threads),
+            pool: Pool::new(opts.threads).with_kernels(opts.kernels),
         })
     }
 }
@@ -567,7 +567,7 @@ impl FastDit {
                 .transpose()?,
             blocks: mod_blocks(&m.blocks, n, p)?,
             fin: FFinal::from(&m.final_layer, p)?,
-            pool: Pool::new(opts.threads),
+            pool: Pool::new(opts.threads).with_kernels(opts.kernels),
         })
     }
 }

@@ -524,7 +524,7 @@ impl FastUnet {
             global_cond_dim: m.global_cond_dim,
             n_obs_steps: m.n_obs_steps,
             input_dim: o,
-            pool: Pool::new(opts.threads),
+            pool: Pool::new(opts.threads).with_kernels(opts.kernels),
         }))
     }
 
