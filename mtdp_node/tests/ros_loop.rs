@@ -487,3 +487,96 @@ fn ros_loop_lifecycle() {
         "transition events"
     );
 }
+
+/// The parameter services answer in rmw_cyclonedds' request layout as well as in
+/// rmw_fastrtps': one store (a change through one is seen through the other), the same
+/// refusals, and `describe_parameters` gives each parameter's descriptor.
+#[test]
+fn ros_loop_parameter_services_in_both_layouts() {
+    use ros2_client::parameters::raw;
+    use ros2_client::rcl_interfaces::*;
+    use ros2_client::ServiceMapping::Cyclone;
+    let domain = domain_for(6);
+    let _node = start_node(domain);
+    let mut peer = Peer::new(domain);
+    let srv = Duration::from_secs(5);
+    let get = |peer: &mut Peer, names: &[&str]| -> Vec<ParameterValue> {
+        let r: GetParametersResponse = peer
+            .call_in(
+                Cyclone,
+                "/mtdp_node/get_parameters",
+                ("rcl_interfaces", "GetParameters"),
+                GetParametersRequest {
+                    names: names.iter().map(|s| s.to_string()).collect(),
+                },
+                srv,
+            )
+            .expect("get_parameters (cyclone layout) answered");
+        r.values.into_iter().map(ParameterValue::from).collect()
+    };
+    let names = ["n_action_steps", "sampler", "checkpoint"];
+    assert_eq!(
+        get(&mut peer, &names),
+        peer.get_parameters("/mtdp_node", &names)
+    );
+    let set = |peer: &mut Peer, name: &str, v: ParameterValue| -> (bool, String) {
+        let r: SetParametersResponse = peer
+            .call_in(
+                Cyclone,
+                "/mtdp_node/set_parameters",
+                ("rcl_interfaces", "SetParameters"),
+                SetParametersRequest {
+                    parameter: vec![raw::Parameter {
+                        name: name.into(),
+                        value: v.into(),
+                    }],
+                },
+                srv,
+            )
+            .expect("set_parameters (cyclone layout) answered");
+        (r.results[0].successful, r.results[0].reason.clone())
+    };
+    assert!(set(&mut peer, "n_action_steps", ParameterValue::Integer(3)).0);
+    // seen through the other layout
+    assert_eq!(
+        peer.get_parameters("/mtdp_node", &["n_action_steps"]),
+        vec![ParameterValue::Integer(3)]
+    );
+    let (ok, why) = set(&mut peer, "checkpoint", ParameterValue::String("x".into()));
+    assert!(!ok && why.contains("read-only"), "{why}");
+    let (ok, why) = set(&mut peer, "n_action_steps", ParameterValue::Integer(99));
+    assert!(!ok && why.contains("exceeds"), "{why}");
+    let r: DescribeParametersResponse = peer
+        .call_in(
+            Cyclone,
+            "/mtdp_node/describe_parameters",
+            ("rcl_interfaces", "DescribeParameters"),
+            DescribeParametersRequest {
+                names: vec!["sampler".into(), "checkpoint".into()],
+            },
+            srv,
+        )
+        .expect("describe_parameters (cyclone layout) answered");
+    assert_eq!(r.values[0].r#type, raw::ParameterType::STRING);
+    assert!(!r.values[0].read_only && r.values[0].description.contains("sampler"));
+    assert!(r.values[1].read_only);
+    let r: ListParametersResponse = peer
+        .call_in(
+            Cyclone,
+            "/mtdp_node/list_parameters",
+            ("rcl_interfaces", "ListParameters"),
+            ListParametersRequest {
+                prefixes: vec![],
+                depth: 0,
+            },
+            srv,
+        )
+        .expect("list_parameters (cyclone layout) answered");
+    for p in mtdp::ros::params::PARAMS {
+        assert!(
+            r.result.names.iter().any(|n| n == p.name),
+            "{} not listed",
+            p.name
+        );
+    }
+}

@@ -8,6 +8,7 @@
 //! - [`obs_buffer`]: the last To observation steps, matched by stamp, staleness checks;
 //! - [`worker`]: the inference thread and its schedule, behind the [`worker::ChunkPredictor`]
 //!   trait;
+//! - [`param_services`]: the rcl_interfaces parameter services in rmw_cyclonedds' layout;
 //! - [`policy_predictor`]: that trait on the real [`crate::policy::Policy`];
 //! - [`node`]: DDS glue (subscriptions, publisher, `~/reset`, `/diagnostics`, rosout).
 
@@ -17,6 +18,7 @@ pub mod lifecycle;
 pub mod limits;
 pub mod node;
 pub mod obs_buffer;
+pub mod param_services;
 pub mod params;
 pub mod policy_predictor;
 pub mod worker;

@@ -319,7 +319,7 @@ impl Managed {
 /// Serves service `name` (`pkg/ty`) in each request layout of `mappings`, one thread per
 /// layout; `handle` answers every request. With several layouts on one topic each server also
 /// receives the others' requests; what it cannot decode it leaves (logged at debug level).
-fn serve<Req, Resp, F>(
+pub(crate) fn serve<Req, Resp, F>(
     node: &mut Node,
     name: &str,
     (pkg, ty): (&str, &str),
@@ -812,6 +812,12 @@ pub fn start(
         )?;
     }
 
+    // the parameter services in rmw_cyclonedds' layout too (ros2-client serves rmw_fastrtps')
+    let cell: super::param_services::NodeCell = Arc::default();
+    if maps.contains(&ros2_client::ServiceMapping::Cyclone) {
+        super::param_services::serve(&mut node, &fqn, &cell)?;
+    }
+
     // spinner (parameter services, discovery)
     let spinner = node.spinner().context("cannot start the spinner")?;
     std::thread::Builder::new()
@@ -838,12 +844,14 @@ pub fn start(
             managed.change(&t).map_err(|e| anyhow!("autostart: {e}"))?;
         }
     }
+    let node = Arc::new(Mutex::new(node));
+    let _ = cell.set(node.clone());
     Ok(RunningNode {
         shared,
         clock,
         fqn,
         managed,
-        node: Arc::new(Mutex::new(node)),
+        node,
     })
 }
 

@@ -411,7 +411,7 @@ pub const PARAMS: &[ParamDoc] = &[
         "both",
         false,
         "both, enhanced, cyclone",
-        "request layouts `~/reset` answers (rmw_fastrtps, rmw_cyclonedds)",
+        "request layouts the node's services answer: ~/reset, lifecycle, parameters (rmw_fastrtps = enhanced, rmw_cyclonedds = cyclone)",
     ),
     param(
         "weights",

@@ -127,11 +127,28 @@ impl Peer {
         Req: Message + Clone + 'static,
         Resp: Message + 'static,
     {
+        self.call_in(ServiceMapping::Enhanced, service, (pkg, ty), req, timeout)
+    }
+
+    /// [`Self::call`] in the request layout `mapping` (Enhanced: rmw_fastrtps', Cyclone:
+    /// rmw_cyclonedds').
+    pub fn call_in<Req, Resp>(
+        &mut self,
+        mapping: ServiceMapping,
+        service: &str,
+        (pkg, ty): (&str, &str),
+        req: Req,
+        timeout: Duration,
+    ) -> Option<Resp>
+    where
+        Req: Message + Clone + 'static,
+        Resp: Message + 'static,
+    {
         let q = QosProfile::publisher_default().history(History::KeepLast { depth: 10 });
         let client = self
             .node
             .create_client::<Req, Resp>(
-                ServiceMapping::Enhanced,
+                mapping,
                 &Name::parse(service).unwrap(),
                 &ServiceTypeName::new(pkg, ty),
                 q.clone(),
