@@ -594,3 +594,17 @@ fn add_noise_follows_the_forward_process() {
     .unwrap();
     assert_eq!(max_abs_diff(&sample.training_target(&x0, &noise), &x0), 0.0);
 }
+
+#[test]
+fn sampler_and_spacing_names_parse_back() {
+    for k in [SamplerKind::Ddpm, SamplerKind::Ddim, SamplerKind::Dpmpp] {
+        assert_eq!(k.name().parse::<SamplerKind>().unwrap(), k);
+    }
+    for s in [
+        TimestepSpacing::Leading,
+        TimestepSpacing::Trailing,
+        TimestepSpacing::Linspace,
+    ] {
+        assert_eq!(s.name().parse::<TimestepSpacing>().unwrap(), s);
+    }
+}

@@ -98,6 +98,28 @@ pub enum SamplerKind {
     Dpmpp,
 }
 
+impl SamplerKind {
+    /// The name [`std::str::FromStr`] reads (and configs and parameters use).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Ddpm => "ddpm",
+            Self::Ddim => "ddim",
+            Self::Dpmpp => "dpmpp",
+        }
+    }
+}
+
+impl TimestepSpacing {
+    /// The name [`std::str::FromStr`] reads.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Leading => "leading",
+            Self::Trailing => "trailing",
+            Self::Linspace => "linspace",
+        }
+    }
+}
+
 impl std::str::FromStr for SamplerKind {
     type Err = crate::Error;
     fn from_str(s: &str) -> Result<Self> {

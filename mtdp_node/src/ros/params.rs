@@ -819,18 +819,8 @@ impl NodeParams {
     /// The values declared on the node (after [`Self::resolve`]).
     pub fn declared(&self) -> Vec<(&'static str, ParameterValue)> {
         use ParameterValue as P;
-        let kind = |k: Option<SamplerKind>| match k {
-            Some(SamplerKind::Ddpm) => "ddpm",
-            Some(SamplerKind::Ddim) => "ddim",
-            Some(SamplerKind::Dpmpp) => "dpmpp",
-            None => "",
-        };
-        let spacing = |s: Option<TimestepSpacing>| match s {
-            Some(TimestepSpacing::Leading) => "leading",
-            Some(TimestepSpacing::Trailing) => "trailing",
-            Some(TimestepSpacing::Linspace) => "linspace",
-            None => "",
-        };
+        let kind = |k: Option<SamplerKind>| k.map_or("", SamplerKind::name);
+        let spacing = |s: Option<TimestepSpacing>| s.map_or("", TimestepSpacing::name);
         let rel = |q: TopicQos| match q.reliability {
             Reliability::BestEffort => "best_effort".to_string(),
             Reliability::Reliable => "reliable".to_string(),
