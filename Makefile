@@ -41,6 +41,9 @@ demo: setup
 lint: venv
 	cargo fmt --all -- --check
 	cargo clippy --locked --workspace --all-targets -- -D warnings
+	@# the libraries take options from their callers: only the binaries read the environment
+	@! grep -rnE 'env::(var|var_os|vars|set_var)\b' mtdp_node/src msg_bridge/src --include=*.rs \
+	  | grep -v '^mtdp_node/src/bin/' || { echo 'lint: a library reads the environment (above)'; exit 1; }
 	$(PY) -m ruff check sim_bridge_py tests benches
 	cd sim_bridge_py && $(PY) -m mypy src
 

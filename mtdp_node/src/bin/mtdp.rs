@@ -14,6 +14,9 @@ use mtdp::diffusion::{SamplerKind, SamplerSpec, TimestepSpacing};
 use mtdp::normalizer::{Affine, LinearNormalizer};
 use mtdp::policy::{ObsBatch, Policy, PredictOptions};
 
+#[path = "shared/env.rs"]
+mod env;
+
 #[derive(Parser)]
 #[command(
     name = "mtdp",
@@ -435,7 +438,7 @@ fn predict(
     sampler: &SamplerArgs,
     seed: u64,
 ) -> Result<()> {
-    let policy = Policy::load_with(ckpt, Some(mtdp::fast::FastOptions::from_env()?))?;
+    let policy = Policy::load_with(ckpt, Some(env::fast_options()?))?;
     let cfg = policy.config().clone();
     let ts = candle_core::safetensors::load(input, &Device::Cpu)
         .with_context(|| format!("reading {}", input.display()))?;
@@ -528,7 +531,7 @@ fn bench(a: &BenchArgs) -> Result<()> {
         }
     };
     // the fast path as the environment (MTDP_FAST, MTDP_THREADS, MTDP_ISA) and --weights say
-    let mut opts = mtdp::fast::FastOptions::from_env()?;
+    let mut opts = env::fast_options()?;
     if let Some(w) = &a.weights {
         opts.weights = w.parse().context("--weights")?;
     }

@@ -11,9 +11,10 @@ use std::process::ExitCode;
 use anyhow::Context as _;
 use mtdp::policy::Policy;
 use mtdp::ros::args::parse_args;
-use mtdp::ros::node::{
-    domain_id_from_env, localhost_only_from_env, make_context, start, Loader, ObsLayout,
-};
+use mtdp::ros::node::{make_context, start, Loader, ObsLayout};
+
+#[path = "shared/env.rs"]
+mod env;
 use mtdp::ros::params::{self, NodeParams};
 use mtdp::ros::policy_predictor::PolicyPredictor;
 
@@ -80,7 +81,7 @@ fn main() -> ExitCode {
             params.checkpoint.display()
         ));
     }
-    let fast = match mtdp::fast::FastOptions::from_env() {
+    let fast = match env::fast_options() {
         Ok(mut o) => {
             o.weights = params.weights.unwrap_or(o.weights);
             o.threads = params.threads.unwrap_or(o.threads);
@@ -109,11 +110,11 @@ fn main() -> ExitCode {
         Ok(s) => s,
         Err(e) => return config_error(e),
     };
-    let domain = match domain_id_from_env() {
+    let domain = match env::domain_id() {
         Ok(d) => d,
         Err(e) => return config_error(e),
     };
-    let ctx = match make_context(domain, localhost_only_from_env()) {
+    let ctx = match make_context(domain, env::localhost_only()) {
         Ok(c) => c,
         Err(e) => {
             eprintln!("mtdp_node: {e:#}");

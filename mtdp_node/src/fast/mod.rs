@@ -58,8 +58,8 @@ impl std::str::FromStr for WeightPrecision {
     }
 }
 
-/// How the fast copy of a network is built. The library never reads these from the
-/// environment; [`FastOptions::from_env`] is for binaries.
+/// How the fast copy of a network is built (the binaries fill it from their flags and the
+/// environment; the library reads neither).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct FastOptions {
     /// Threads the dense layers are split across.
@@ -73,47 +73,6 @@ pub struct FastOptions {
 }
 
 impl FastOptions {
-    /// The defaults with what the environment says: `MTDP_THREADS` (else `RAYON_NUM_THREADS`)
-    /// threads, `MTDP_WEIGHTS` (`f32` or `f16`), `MTDP_FAST=0` (no fast path), `MTDP_ISA`
-    /// (`avx512`, `avx2`, `portable`). For binaries; an unparsable value is an error naming
-    /// the variable.
-    pub fn from_env() -> Result<Self> {
-        let var = |k: &str| std::env::var(k).ok().filter(|v| !v.trim().is_empty());
-        let mut o = Self::default();
-        if let Some(v) = var("MTDP_WEIGHTS") {
-            o.weights = v
-                .trim()
-                .parse()
-                .map_err(|e: crate::Error| crate::Error::config(format!("MTDP_WEIGHTS: {e}")))?;
-        }
-        for k in ["MTDP_THREADS", "RAYON_NUM_THREADS"] {
-            if let Some(v) = var(k) {
-                match v.trim().parse::<usize>() {
-                    Ok(n) if n > 0 => {
-                        o.threads = n;
-                        break;
-                    }
-                    _ => {
-                        return Err(crate::Error::config(format!(
-                            "{k} = `{v}`: expected a positive number of threads"
-                        )))
-                    }
-                }
-            }
-        }
-        if let Some(v) = var("MTDP_FAST") {
-            o.enabled = !matches!(v.trim(), "0" | "off" | "false");
-        }
-        if let Some(v) = var("MTDP_ISA") {
-            o.kernels = Some(KernelIsa::parse(v.trim()).ok_or_else(|| {
-                crate::Error::config(format!(
-                    "MTDP_ISA = `{v}`: expected avx512, avx2 or portable"
-                ))
-            })?);
-        }
-        Ok(o)
-    }
-
     pub fn with_threads(self, threads: usize) -> Self {
         Self {
             threads: threads.max(1),

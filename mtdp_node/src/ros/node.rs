@@ -109,28 +109,6 @@ impl ParamGate {
     }
 }
 
-/// The domain id from `ROS_DOMAIN_ID` (0 when unset).
-pub fn domain_id_from_env() -> anyhow::Result<u16> {
-    match std::env::var("ROS_DOMAIN_ID") {
-        Err(_) => Ok(0),
-        Ok(s) if s.trim().is_empty() => Ok(0),
-        Ok(s) => match s.trim().parse::<u16>() {
-            Ok(d) if d <= 232 => Ok(d),
-            _ => Err(anyhow!(
-                "ROS_DOMAIN_ID `{s}`: expected an integer in 0..=232"
-            )),
-        },
-    }
-}
-
-/// Whether discovery is restricted to this host (`ROS_LOCALHOST_ONLY=1` or
-/// `ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`).
-pub fn localhost_only_from_env() -> bool {
-    std::env::var("ROS_LOCALHOST_ONLY").is_ok_and(|v| v == "1")
-        || std::env::var("ROS_AUTOMATIC_DISCOVERY_RANGE")
-            .is_ok_and(|v| v.eq_ignore_ascii_case("localhost"))
-}
-
 /// A ROS context on `domain`, loopback only if asked.
 pub fn make_context(domain: u16, localhost_only: bool) -> anyhow::Result<Context> {
     let mut b = DomainParticipantBuilder::new(domain);

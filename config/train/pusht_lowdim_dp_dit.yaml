@@ -1,0 +1,57 @@
+# diffusion_policy's lowdim PushT task (9 keypoints x 2 + agent_pos = 20 values; action 2;
+# horizon 16, To 2, Ta 8) with the paper's DP-DiT baseline, at the size and schedule of
+# config/train/pusht_lowdim_mtdp.yaml (4 layers, n_emb 128, batch 64, no dropout), so the two
+# compare at equal budget. Data: python -m sim_bridge_py collect --task pusht
+# --episodes 200 --out data/pusht_expert_200.zarr
+name: pusht_lowdim_dp_dit
+seed: 42
+dataset:
+  path: data/pusht_expert_200.zarr
+  layout: pusht_lowdim
+  val_ratio: 0.02
+  seed: 42
+policy:
+  task: pusht_lowdim
+  horizon: 16
+  n_obs_steps: 2
+  n_action_steps: 8
+  action_dim: 2
+  obs:
+    low_dim:
+      - {name: obs, dim: 20}
+  model:
+    family: dp_dit
+    input_dim: 2
+    output_dim: 2
+    horizon: 16
+    n_obs_steps: 2
+    cond_dim: 20
+    n_layer: 4
+    n_head: 4
+    n_emb: 128
+    p_drop_emb: 0.0
+    p_drop_attn: 0.0
+  schedule:
+    num_train_timesteps: 100
+    beta_schedule: squaredcos_cap_v2
+    clip_sample: true
+    prediction_type: epsilon
+  sampler:
+    kind: ddim
+    num_inference_steps: 16
+    timestep_spacing: leading
+normalizer: limits
+optimizer:
+  lr: 3.0e-4
+  betas: [0.9, 0.95]
+  weight_decay: 1.0e-3
+lr_schedule: cosine
+lr_warmup_steps: 500
+ema:
+  power: 0.75
+  max_value: 0.9999
+batch_size: 64
+num_epochs: 100
+checkpoint_every_epochs: 5
+val_every_epochs: 1
+log_every_steps: 10
