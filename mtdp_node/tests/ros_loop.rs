@@ -237,7 +237,11 @@ fn ros_loop_bad_input_is_rejected_and_reported() {
             st.level,
             st.message
         );
-        if *what != "topic stops" {
+        if *what == "topic stops" {
+            // a silent topic is a warning, not an error: nothing was rejected
+            assert_eq!(st.level, DiagnosticStatus::WARN, "{what}: {}", st.message);
+            assert!(st.message.contains("no message"), "{what}: {}", st.message);
+        } else {
             assert_eq!(st.level, DiagnosticStatus::ERROR, "{what}: {}", st.message);
             let rejected: u64 = st.value("rejected_total").unwrap().parse().unwrap();
             assert!(rejected > 0, "{what}: no rejection counted");

@@ -899,6 +899,8 @@ impl Diagnostics {
         let mut message = "running".to_string();
         let mut rejected_total = 0;
         let mut recent_errors = Vec::new();
+        // a silent topic is a warning (the node waits), a rejected message an error
+        let mut silent = Vec::new();
         let last = rj.last.lock().clone();
         for (i, s) in sources.iter().enumerate() {
             let n = rj.counts[i].load(Ordering::Relaxed);
@@ -918,7 +920,7 @@ impl Diagnostics {
             }
             if age.is_some_and(|a| a > max_age) {
                 level = level.max(DiagnosticStatus::WARN);
-                recent_errors.push(format!("{s}: no message for {:.2} s", age.unwrap_or(0.0)));
+                silent.push(format!("{s}: no message for {:.2} s", age.unwrap_or(0.0)));
             }
         }
         kv("rejected_total", rejected_total.to_string());
@@ -945,6 +947,10 @@ impl Diagnostics {
             );
         }
         *prev_overruns = st.overruns;
+        if !silent.is_empty() {
+            level = level.max(DiagnosticStatus::WARN);
+            message = silent.join("; ");
+        }
         if !recent_errors.is_empty() {
             level = DiagnosticStatus::ERROR;
             message = recent_errors.join("; ");
