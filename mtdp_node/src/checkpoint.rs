@@ -27,6 +27,106 @@ pub const FORMAT: &str = "mtdp-policy-v1";
 /// Reference buffers that are not parameters (they are recomputed), accepted and ignored.
 const IGNORED_SUFFIXES: &[&str] = &["model.mask", "model.memory_mask", "model._dummy_variable"];
 
+/// Limits on what a checkpoint's config may declare. Real policies stay far below them; beyond
+/// them the config is corrupt (or hostile), and the noise schedule, the network and its buffers
+/// it describes would take unbounded memory and time to build.
+pub mod limits {
+    /// Any integer of the config (layer counts, widths, ...).
+    pub const MAX_INT: u64 = 1 << 24;
+    /// `schedule.num_train_timesteps` and `sampler.num_inference_steps`.
+    pub const MAX_TIMESTEPS: usize = 100_000;
+    /// `horizon`, `n_obs_steps`, `n_action_steps`, `action_start`.
+    pub const MAX_STEPS: usize = 4096;
+    /// `action_dim`, each low-dim size, and their sum.
+    pub const MAX_DIM: usize = 1 << 16;
+    /// Cameras of one observation.
+    pub const MAX_CAMERAS: usize = 64;
+    /// Camera height / width (and crop sizes).
+    pub const MAX_IMAGE_SIDE: usize = 8192;
+}
+
+/// Refuses any integer larger than [`limits::MAX_INT`] (or negative) in the config JSON, before
+/// it is typed: sizes derived from such values overflow.
+fn check_json_ints(v: &serde_json::Value, at: &str) -> std::result::Result<(), String> {
+    use serde_json::Value as J;
+    match v {
+        J::Number(n) if n.is_u64() || n.is_i64() => match n.as_u64() {
+            Some(u) if u <= limits::MAX_INT => Ok(()),
+            _ => Err(format!(
+                "`{at}` = {n} is out of range (integers must lie in 0..={})",
+                limits::MAX_INT
+            )),
+        },
+        J::Array(a) => a
+            .iter()
+            .enumerate()
+            .try_for_each(|(i, x)| check_json_ints(x, &format!("{at}[{i}]"))),
+        J::Object(m) => m
+            .iter()
+            .try_for_each(|(k, x)| check_json_ints(x, &format!("{at}.{k}"))),
+        _ => Ok(()),
+    }
+}
+
+/// Checks the sizes the config declares against [`limits`], and the divisors the network
+/// build relies on (the config's own consistency is [`PolicyConfig::validate`]'s job). Used on
+/// every config read from a file: checkpoints and imported diffusion_policy cfgs.
+pub(crate) fn check_declared_sizes(c: &PolicyConfig) -> std::result::Result<(), String> {
+    use crate::model::ModelConfig;
+    use limits::*;
+    // `ConditionalUnet1D::with_second_blocks` computes `channels % n_groups`
+    let unet = match &c.model {
+        ModelConfig::DpUnet(u) => Some(u),
+        ModelConfig::Mudp(m) => Some(&m.unet),
+        _ => None,
+    };
+    if let Some(u) = unet {
+        if u.n_groups == 0 {
+            return Err("model.n_groups must be at least 1".into());
+        }
+    }
+    let over = |what: &str, v: usize, max: usize| -> std::result::Result<(), String> {
+        if v > max {
+            Err(format!("{what} = {v} is implausibly large (at most {max})"))
+        } else {
+            Ok(())
+        }
+    };
+    over(
+        "schedule.num_train_timesteps",
+        c.schedule.num_train_timesteps,
+        MAX_TIMESTEPS,
+    )?;
+    over(
+        "sampler.num_inference_steps",
+        c.sampler.num_inference_steps,
+        MAX_TIMESTEPS,
+    )?;
+    over("horizon", c.horizon, MAX_STEPS)?;
+    over("n_obs_steps", c.n_obs_steps, MAX_STEPS)?;
+    over("n_action_steps", c.n_action_steps, MAX_STEPS)?;
+    over("action_start", c.action_start.unwrap_or(0), MAX_STEPS)?;
+    over("action_dim", c.action_dim, MAX_DIM)?;
+    over("number of low-dim inputs", c.obs.low_dim.len(), MAX_DIM)?;
+    for l in &c.obs.low_dim {
+        over(&format!("obs.low_dim `{}`", l.name), l.dim, MAX_DIM)?;
+    }
+    over("sum of the low-dim sizes", c.obs.low_dim_total(), MAX_DIM)?;
+    over("number of cameras", c.obs.cameras.len(), MAX_CAMERAS)?;
+    for cam in &c.obs.cameras {
+        let (ch, cw) = cam.crop.unwrap_or((0, 0));
+        for (what, v) in [
+            ("height", cam.height),
+            ("width", cam.width),
+            ("crop height", ch),
+            ("crop width", cw),
+        ] {
+            over(&format!("camera `{}` {what}", cam.name), v, MAX_IMAGE_SIDE)?;
+        }
+    }
+    Ok(())
+}
+
 /// A checkpoint in memory: the tensors and the metadata.
 pub struct Checkpoint {
     pub config: PolicyConfig,
@@ -41,8 +141,13 @@ impl Checkpoint {
             path: path.into(),
             source: e,
         })?;
+        Self::from_bytes(&bytes, path, device)
+    }
+
+    /// Parses a checkpoint already in memory (`path` only names it in errors).
+    pub fn from_bytes(bytes: &[u8], path: &Path, device: &Device) -> Result<Self> {
         let ckerr = |m: String| Error::checkpoint(path, m);
-        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+        let (_, meta) = safetensors::SafeTensors::read_metadata(bytes)
             .map_err(|e| ckerr(format!("not a safetensors file ({e}); is it truncated or a PyTorch .ckpt? (convert .ckpt files with `mtdp import-dp`)")))?;
         let metadata: BTreeMap<String, String> = meta
             .metadata()
@@ -58,10 +163,14 @@ impl Checkpoint {
         let cfg_json = metadata
             .get("mtdp.config")
             .ok_or_else(|| ckerr("metadata has no `mtdp.config`".into()))?;
-        let config: PolicyConfig = serde_json::from_str(cfg_json)
+        let cfg_value: serde_json::Value = serde_json::from_str(cfg_json)
             .map_err(|e| ckerr(format!("invalid `mtdp.config`: {e}")))?;
+        check_json_ints(&cfg_value, "config").map_err(|e| ckerr(format!("`mtdp.config`: {e}")))?;
+        let config: PolicyConfig = serde_json::from_value(cfg_value)
+            .map_err(|e| ckerr(format!("invalid `mtdp.config`: {e}")))?;
+        check_declared_sizes(&config).map_err(|e| ckerr(format!("`mtdp.config`: {e}")))?;
         config.validate().map_err(|e| ckerr(e.to_string()))?;
-        let tensors = candle_core::safetensors::load_buffer(&bytes, device)
+        let tensors = candle_core::safetensors::load_buffer(bytes, device)
             .map_err(|e| ckerr(format!("cannot read the tensors: {e}")))?;
         Ok(Self {
             config,
@@ -115,21 +224,90 @@ impl Checkpoint {
     }
 }
 
+/// Mismatches collected before the network build is stopped: a config that disagrees with its
+/// weights this much (e.g. a corrupt `n_layer`) is not worth building to the end.
+const MAX_PROBLEMS: usize = 1000;
+
+/// Placeholders (zeros for missing or mis-shaped weights, so that the build goes on and every
+/// mismatch is reported) larger than this many elements and than every weight of the file are
+/// refused, and so are placeholders beyond twice the file's weights (or 16 times this) in all:
+/// the shapes then come from a config that does not describe these weights, and creating them
+/// could take any amount of memory.
+const MAX_PLACEHOLDER_ELEMS: usize = 1 << 20;
+
 /// A VarBuilder backend over a tensor map that records every name and shape the network asks
 /// for, so that all mismatches can be reported together (see [`StrictWeights::finish`]).
 pub struct StrictWeights {
     tensors: HashMap<String, Tensor>,
+    /// Element count of the largest tensor in `tensors`.
+    largest: usize,
+    /// Elements that placeholders may still take, in all (see [`MAX_PLACEHOLDER_ELEMS`]).
+    placeholder_budget: Mutex<usize>,
     problems: Mutex<Vec<String>>,
     used: Mutex<BTreeSet<String>>,
 }
 
 impl StrictWeights {
     pub fn new(tensors: HashMap<String, Tensor>) -> std::sync::Arc<Self> {
+        let largest = tensors.values().map(Tensor::elem_count).max().unwrap_or(0);
+        let total: usize = tensors.values().map(Tensor::elem_count).sum();
         std::sync::Arc::new(Self {
             tensors,
+            largest,
+            placeholder_budget: Mutex::new(total.saturating_mul(2).max(16 * MAX_PLACEHOLDER_ELEMS)),
             problems: Mutex::new(vec![]),
             used: Mutex::new(BTreeSet::new()),
         })
+    }
+
+    /// Records `problem`, then returns zeros of shape `s` in place of the weight, or fails when
+    /// there are too many problems or the shape is implausibly large (see
+    /// [`MAX_PLACEHOLDER_ELEMS`]).
+    fn placeholder(
+        &self,
+        problem: String,
+        s: Shape,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let n_problems = match self.problems.lock() {
+            Ok(mut p) => {
+                p.push(problem.clone());
+                p.len()
+            }
+            Err(_) => 0,
+        };
+        let elems = s.dims().iter().try_fold(1usize, |n, &d| n.checked_mul(d));
+        let limit = self.largest.max(MAX_PLACEHOLDER_ELEMS);
+        let within_budget = |n: usize| match self.placeholder_budget.lock() {
+            Ok(mut left) => match left.checked_sub(n) {
+                Some(l) => {
+                    *left = l;
+                    true
+                }
+                None => false,
+            },
+            Err(_) => false,
+        };
+        match elems {
+            Some(n) if n <= limit && within_budget(n) => {}
+            _ => candle_core::bail!(
+                "{problem}, and the checkpoint holds no weights that large: its config does not \
+                 describe its weights (corrupt, or edited by hand?)"
+            ),
+        }
+        if n_problems > MAX_PROBLEMS {
+            let first = self
+                .problems
+                .lock()
+                .map(|p| p.iter().take(5).cloned().collect::<Vec<_>>().join("; "))
+                .unwrap_or_default();
+            candle_core::bail!(
+                "more than {MAX_PROBLEMS} weight mismatches, the network build was stopped: the \
+                 config does not describe the weights (first: {first}; ...)"
+            );
+        }
+        Tensor::zeros(s, dtype, dev)
     }
 
     /// After the network is built: fails listing missing weights, shape mismatches and weights
@@ -186,20 +364,16 @@ impl SimpleBackend for Shared {
         match w.tensors.get(name) {
             Some(t) if t.shape() == &s => t.to_dtype(dtype)?.to_device(dev),
             Some(t) => {
-                if let Ok(mut p) = w.problems.lock() {
-                    p.push(format!(
-                        "`{name}` has shape {:?}, the model expects {:?}",
-                        t.dims(),
-                        s.dims()
-                    ));
-                }
-                Tensor::zeros(s, dtype, dev)
+                let problem = format!(
+                    "`{name}` has shape {:?}, the model expects {:?}",
+                    t.dims(),
+                    s.dims()
+                );
+                w.placeholder(problem, s, dtype, dev)
             }
             None => {
-                if let Ok(mut p) = w.problems.lock() {
-                    p.push(format!("missing weight `{name}` {:?}", s.dims()));
-                }
-                Tensor::zeros(s, dtype, dev)
+                let problem = format!("missing weight `{name}` {:?}", s.dims());
+                w.placeholder(problem, s, dtype, dev)
             }
         }
     }
@@ -360,4 +534,75 @@ pub fn varmap_tensors(varmap: &candle_nn::VarMap) -> Result<BTreeMap<String, Ten
     data.iter()
         .map(|(k, v)| Ok((k.clone(), v.as_tensor().detach().copy()?)))
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::ModelConfig;
+
+    /// A checkpoint file with `config` and no tensors.
+    fn file_with(config: &serde_json::Value) -> Vec<u8> {
+        let meta = HashMap::from([
+            ("mtdp.format".to_string(), FORMAT.to_string()),
+            ("mtdp.config".to_string(), config.to_string()),
+        ]);
+        let none: Vec<(&str, Tensor)> = vec![];
+        safetensors::tensor::serialize(none, Some(meta)).unwrap()
+    }
+
+    fn load(config: &serde_json::Value) -> Result<Checkpoint> {
+        Checkpoint::from_bytes(&file_with(config), Path::new("t.safetensors"), &Device::Cpu)
+    }
+
+    fn tiny(model: &str) -> serde_json::Value {
+        serde_json::to_value(crate::presets::policy_config("tiny", model).unwrap()).unwrap()
+    }
+
+    #[test]
+    fn declared_sizes_beyond_the_limits_are_refused() {
+        // what the fuzzer found (each hung, overflowed or divided by zero before)
+        let mut c = tiny("dp_unet");
+        c["schedule"]["num_train_timesteps"] = 1_073_741_824u64.into();
+        let e = load(&c).err().unwrap().to_string();
+        assert!(e.contains("num_train_timesteps"), "{e}");
+        let mut c = tiny("dp_unet");
+        c["model"]["n_groups"] = 0.into();
+        let e = load(&c).err().unwrap().to_string();
+        assert!(e.contains("n_groups"), "{e}");
+        let mut c = tiny("mtdp");
+        c["action_start"] = u64::MAX.into();
+        let e = load(&c).err().unwrap().to_string();
+        assert!(e.contains("out of range"), "{e}");
+        let mut c = tiny("mtdp");
+        c["obs"]["low_dim"][0]["dim"] = (1u64 << 24).into();
+        let e = load(&c).err().unwrap().to_string();
+        assert!(e.contains("implausibly large"), "{e}");
+        assert!(load(&tiny("mtdp")).is_ok());
+    }
+
+    #[test]
+    fn a_config_far_larger_than_its_weights_stops_the_build() {
+        let mut c = tiny("mtdp");
+        c["model"]["n_layer"] = 2_000_000.into();
+        let ck = load(&c).unwrap();
+        assert!(matches!(&ck.config.model, ModelConfig::Mtdp(m) if m.n_layer == 2_000_000));
+        let t = std::time::Instant::now();
+        let e = crate::policy::Policy::from_checkpoint(ck, Path::new("t.safetensors"))
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("build was stopped"), "{e}");
+        assert!(t.elapsed() < std::time::Duration::from_secs(10));
+        // a weight far larger than any in the file is not created as zeros
+        let mut c = tiny("mtdp");
+        c["model"]["n_emb"] = 1_048_576.into();
+        c["model"]["n_head"] = 4.into();
+        let ck = load(&c).unwrap();
+        let e = crate::policy::Policy::from_checkpoint(ck, Path::new("t.safetensors"))
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("holds no weights that large"), "{e}");
+    }
 }

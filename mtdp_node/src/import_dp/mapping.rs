@@ -67,10 +67,9 @@ impl<'a> Section<'a> {
     fn usize_opt(&self, key: &str) -> Result<Option<usize>> {
         match self.raw(key) {
             None => Ok(None),
-            Some(v) => v
-                .as_u64()
-                .map(|u| Some(u as usize))
-                .ok_or_else(|| self.bad(key, "a non-negative integer", v)),
+            Some(v) => size_value(v)
+                .map(Some)
+                .ok_or_else(|| self.bad(key, SIZE_WANTED, v)),
         }
     }
     fn usize_req(&self, key: &str) -> Result<usize> {
@@ -106,13 +105,30 @@ impl<'a> Section<'a> {
             None => Ok(None),
             Some(Json::Array(a)) => a
                 .iter()
-                .map(|x| x.as_u64().map(|u| u as usize))
+                .map(size_value)
                 .collect::<Option<Vec<_>>>()
                 .map(Some)
-                .ok_or_else(|| self.bad(key, "a list of integers", &Json::Array(a.clone()))),
+                .ok_or_else(|| self.bad(key, "a list of such integers", &Json::Array(a.clone()))),
             Some(v) => Err(self.bad(key, "a list of integers", v)),
         }
     }
+}
+
+/// What a size of the cfg must be (sums and products of such sizes cannot overflow).
+const SIZE_WANTED: &str = "an integer in 0..=16777216";
+const _: () = assert!(crate::checkpoint::limits::MAX_INT == 16_777_216);
+
+/// A size of the cfg: a non-negative integer up to [`crate::checkpoint::limits::MAX_INT`].
+fn size_value(v: &Json) -> Option<usize> {
+    v.as_u64()
+        .filter(|u| *u <= crate::checkpoint::limits::MAX_INT)
+        .and_then(|u| usize::try_from(u).ok())
+}
+
+/// Size `i` of a weight's shape (0 when the weight has fewer dimensions: the shape checks then
+/// report the mismatch).
+fn dim(shape: &[usize], i: usize) -> usize {
+    shape.get(i).copied().unwrap_or(0)
 }
 
 /// The last dotted component of a `_target_` (the class name).
@@ -345,6 +361,8 @@ pub fn policy_config(cfg: &Json, tensors: &BTreeMap<String, Tensor>) -> Result<M
         },
         task,
     };
+    // sizes first: `validate` adds them up
+    crate::checkpoint::check_declared_sizes(&config).map_err(Error::config)?;
     config.validate()?;
     check_weights(&config, tensors)?;
     Ok(Mapped {
@@ -399,14 +417,18 @@ fn transformer(
         )));
     }
     let w = shape(tensors, "model.input_emb.weight")?;
-    checks.eq("n_emb (model.input_emb.weight rows)", c.n_emb, w[0]);
+    checks.eq("n_emb (model.input_emb.weight rows)", c.n_emb, dim(w, 0));
     checks.eq(
         "input_dim (model.input_emb.weight columns)",
         c.input_dim,
         *w.last().unwrap_or(&0),
     );
     let w = shape(tensors, "model.head.weight")?;
-    checks.eq("output_dim (model.head.weight rows)", c.output_dim, w[0]);
+    checks.eq(
+        "output_dim (model.head.weight rows)",
+        c.output_dim,
+        dim(w, 0),
+    );
     let w = shape(tensors, "model.cond_obs_emb.weight")?;
     checks.eq(
         "cond_dim (model.cond_obs_emb.weight columns)",
@@ -491,7 +513,7 @@ fn unet(
     for (i, &dd) in c.down_dims.iter().enumerate() {
         let name = format!("model.down_modules.{i}.0.blocks.0.block.0.weight");
         let Ok(w) = shape(tensors, &name) else { break };
-        checks.eq(&format!("down_dims[{i}] ({name})"), dd, w[0]);
+        checks.eq(&format!("down_dims[{i}] ({name})"), dd, dim(w, 0));
         checks.eq(
             &format!("input channels of {name}"),
             c_in,
@@ -511,7 +533,11 @@ fn unet(
         *w.get(1).unwrap_or(&0),
     );
     let film = c.down_dims[0] * if c.cond_predict_scale { 2 } else { 1 };
-    checks.eq("FiLM outputs (cond_predict_scale doubles them)", film, w[0]);
+    checks.eq(
+        "FiLM outputs (cond_predict_scale doubles them)",
+        film,
+        dim(w, 0),
+    );
     Ok(ModelConfig::DpUnet(c))
 }
 
@@ -603,4 +629,34 @@ fn check_weights(config: &PolicyConfig, tensors: &BTreeMap<String, Tensor>) -> R
     strict
         .finish(&["model."])
         .map_err(|e| Error::config(format!("the weights do not fit the mapped config: {e}")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cfg_sizes_out_of_range_are_errors_not_overflows() {
+        // what the fuzzer found: obs_dim * n_obs_steps overflowed (a panic in debug builds)
+        let cfg = serde_json::json!({
+            "policy": {
+                "_target_": "diffusion_policy.policy.DiffusionUnetLowdimPolicy",
+                "model": {"_target_": "ConditionalUnet1D", "input_dim": 2},
+                "noise_scheduler": {"_target_": "DDPMScheduler"},
+                "horizon": 16,
+                "n_obs_steps": 2,
+                "n_action_steps": 8,
+                "obs_dim": u64::MAX,
+                "action_dim": 2,
+            }
+        });
+        let e = policy_config(&cfg, &BTreeMap::new())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("obs_dim") && e.contains("0..=16777216"), "{e}");
+        assert_eq!(size_value(&serde_json::json!(1 << 24)), Some(1 << 24));
+        assert_eq!(size_value(&serde_json::json!((1 << 24) + 1)), None);
+        assert_eq!(size_value(&serde_json::json!(-1)), None);
+        assert_eq!(dim(&[], 0), 0);
+    }
 }

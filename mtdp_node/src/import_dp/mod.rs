@@ -46,11 +46,17 @@ pub type Imported = (
 /// `dp.scheduler_target`, `dp.cfg` (the whole cfg as JSON) and any notes on behaviour that
 /// differs from the reference (`dp.note`).
 pub fn import_dp_checkpoint(input: &Path) -> Result<Imported> {
-    let ckerr = |m: String| Error::checkpoint(input, m);
     let bytes = std::fs::read(input).map_err(|e| Error::Io {
         path: input.into(),
         source: e,
     })?;
+    import_dp_bytes(bytes, input)
+}
+
+/// [`import_dp_checkpoint`] of a file already in memory (`input` names it in errors and in the
+/// `source` metadata).
+pub fn import_dp_bytes(bytes: Vec<u8>, input: &Path) -> Result<Imported> {
+    let ckerr = |m: String| Error::checkpoint(input, m);
     let archive = TorchArchive::read(bytes).map_err(ckerr)?;
     let pk = &archive.pickle;
     let root = &pk.root;

@@ -71,8 +71,15 @@ pub struct PickleError {
     pub msg: String,
 }
 
-/// A pickle that creates more objects than this is refused as corrupt.
-const MAX_NODES: usize = 50_000_000;
+/// A pickle that creates more objects than this is refused as corrupt. The pickle of a real
+/// checkpoint holds a few objects per tensor (tens of thousands for the largest models); the
+/// cap keeps the arena (about 200 bytes an object) well under 1 GiB.
+const MAX_NODES: usize = 2_000_000;
+
+/// Deepest stack (values pushed and not yet consumed) and most memo entries accepted, for the
+/// same reason: one byte of input can push a value or memoise one.
+const MAX_STACK: usize = 2_000_000;
+const MAX_MEMO: usize = 2_000_000;
 
 impl Pickle {
     /// Decodes a whole pickle stream (up to its `STOP`).
@@ -264,6 +271,9 @@ impl<'a> Machine<'a> {
 
     fn memo_put(&mut self, key: u64) -> Result<(), PickleError> {
         let v = self.top()?;
+        if self.memo.len() >= MAX_MEMO && !self.memo.contains_key(&key) {
+            return self.err("too many memo entries");
+        }
         self.memo.insert(key, v);
         Ok(())
     }
@@ -387,6 +397,9 @@ impl<'a> Machine<'a> {
 
     fn run(mut self) -> Result<Pickle, PickleError> {
         loop {
+            if self.stack.len() >= MAX_STACK {
+                return self.err("the stack is too deep (corrupt or hostile)");
+            }
             let op = self.u8()?;
             match op {
                 0x80 => {
@@ -710,6 +723,32 @@ mod tests {
 #[cfg(test)]
 mod amplification_tests {
     use super::*;
+
+    #[test]
+    fn one_byte_objects_and_pushes_are_capped() {
+        // EMPTY_TUPLE then POP, many times: an object per two bytes
+        let mut p = b"\x80\x02".to_vec();
+        for _ in 0..MAX_NODES + 1 {
+            p.extend_from_slice(b")0");
+        }
+        p.extend_from_slice(b"N.");
+        let e = Pickle::parse(&p).unwrap_err();
+        assert!(e.msg.contains("too many objects"), "{e}");
+        // NONE pushed without end
+        let mut p = b"\x80\x02".to_vec();
+        p.extend(std::iter::repeat_n(b'N', MAX_STACK + 1));
+        p.push(b'.');
+        let e = Pickle::parse(&p).unwrap_err();
+        assert!(e.msg.contains("stack"), "{e}");
+        // NONE, MEMOIZE, POP: a memo entry per three bytes
+        let mut p = b"\x80\x04".to_vec();
+        for _ in 0..MAX_MEMO + 1 {
+            p.extend_from_slice(b"N\x940");
+        }
+        p.extend_from_slice(b"N.");
+        let e = Pickle::parse(&p).unwrap_err();
+        assert!(e.msg.contains("memo"), "{e}");
+    }
 
     #[test]
     fn a_stream_that_copies_itself_endlessly_is_refused() {

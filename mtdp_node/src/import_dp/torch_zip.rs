@@ -51,6 +51,10 @@ fn read_entry_limited(
 /// Largest tensor accepted (16 GiB).
 const MAX_TENSOR_BYTES: usize = 1 << 34;
 
+/// Largest tensor accepted from a view that repeats storage elements (a stride 0 or overlapping
+/// strides): its size is only declared, not backed by bytes in the file (256 MiB).
+const MAX_EXPANDED_BYTES: usize = 1 << 28;
+
 /// Largest `data.pkl` accepted (the pickle of a huge model is still only megabytes).
 const MAX_PICKLE: u64 = 1 << 30;
 
@@ -199,7 +203,18 @@ impl TorchArchive {
         let need = last
             .checked_add(1)
             .and_then(|n| n.checked_mul(elem))
+            .filter(|n| *n <= MAX_TENSOR_BYTES)
             .ok_or_else(overflow)?;
+        let out_len = numel
+            .checked_mul(elem)
+            .filter(|n| *n <= MAX_TENSOR_BYTES)
+            .ok_or_else(overflow)?;
+        if out_len > need && out_len > MAX_EXPANDED_BYTES {
+            return Err(format!(
+                "tensor {size:?} / {stride:?} repeats its storage's {need} bytes into {out_len} \
+                 bytes (more than the {MAX_EXPANDED_BYTES} accepted for such views)"
+            ));
+        }
         let name = format!("{}data/{key}", self.prefix);
         let data = read_entry_limited(&mut self.zip.borrow_mut(), &name, need as u64)?;
         if data.len() < need {
@@ -208,10 +223,6 @@ impl TorchArchive {
                 data.len()
             ));
         }
-        let out_len = numel
-            .checked_mul(elem)
-            .filter(|n| *n <= MAX_TENSOR_BYTES)
-            .ok_or_else(overflow)?;
         let mut out = Vec::with_capacity(out_len);
         {
             let contiguous = size
@@ -261,15 +272,21 @@ mod tests {
 
     /// A torch.save-like zip holding one tensor record with the given size / stride / offset.
     fn archive(offset: u8, size: (u8, u8), stride: (u8, u8), storage: &[f32]) -> Vec<u8> {
+        let dims = [b'K', size.0, b'K', size.1, 0x86];
+        let strides = [b'K', stride.0, b'K', stride.1, 0x86];
+        archive_ops(offset, &dims, &strides, storage)
+    }
+
+    /// [`archive`] with the size and stride tuples given as pickle opcodes.
+    fn archive_ops(offset: u8, size: &[u8], stride: &[u8], storage: &[f32]) -> Vec<u8> {
         let mut p: Vec<u8> = b"\x80\x02ctorch._utils\n_rebuild_tensor_v2\n(".to_vec();
         p.extend_from_slice(b"(X\x07\x00\x00\x00storagectorch\nFloatStorage\nX\x01\x00\x00\x000");
         p.extend_from_slice(b"X\x03\x00\x00\x00cpuK");
         p.push(storage.len() as u8);
         p.extend_from_slice(b"tQK");
         p.push(offset);
-        p.extend_from_slice(&[
-            b'K', size.0, b'K', size.1, 0x86, b'K', stride.0, b'K', stride.1, 0x86,
-        ]);
+        p.extend_from_slice(size);
+        p.extend_from_slice(stride);
         p.extend_from_slice(b"\x89ccollections\nOrderedDict\n)RtR.");
         let mut z = zip::ZipWriter::new(Cursor::new(Vec::new()));
         let o = zip::write::SimpleFileOptions::default()
@@ -306,5 +323,19 @@ mod tests {
         // a view reaching past its storage is refused, not read out of bounds
         let a = TorchArchive::read(archive(2, (2, 3), (3, 1), &data)).unwrap();
         assert!(a.tensor(&a.pickle.root).unwrap_err().contains("needs"));
+        // a stride-0 view of one element declared 4 GiB large is refused before allocating
+        let mut size = vec![b'J'];
+        size.extend_from_slice(&(1i32 << 26).to_le_bytes());
+        size.extend_from_slice(&[b'K', 16, 0x86]);
+        let a = TorchArchive::read(archive_ops(0, &size, b"K\x00K\x00\x86", &data)).unwrap();
+        let e = a.tensor(&a.pickle.root).unwrap_err();
+        assert!(e.contains("repeats"), "{e}");
+        // a small one is rebuilt
+        let a = TorchArchive::read(archive(1, (2, 2), (0, 0), &data)).unwrap();
+        let t = a.tensor(&a.pickle.root).unwrap();
+        assert_eq!(
+            t.to_vec2::<f32>().unwrap(),
+            vec![vec![1., 1.], vec![1., 1.]]
+        );
     }
 }

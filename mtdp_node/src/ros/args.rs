@@ -167,16 +167,27 @@ fn from_yaml(y: &serde_yaml::Value) -> Result<RawValue, String> {
 /// Whether a node pattern of a parameter file (`/**`, `/robot1/mtdp_node`, `mtdp_node`, `/*/x`)
 /// matches the fully qualified node name `fqn` (`/robot1/mtdp_node`).
 pub fn node_pattern_matches(pattern: &str, fqn: &str) -> bool {
-    let pat: Vec<&str> = pattern.split('/').filter(|s| !s.is_empty()).collect();
     let name: Vec<&str> = fqn.split('/').filter(|s| !s.is_empty()).collect();
-    fn m(p: &[&str], n: &[&str]) -> bool {
-        match p.first() {
-            None => n.is_empty(),
-            Some(&"**") => (0..=n.len()).any(|k| m(&p[1..], &n[k..])),
-            Some(&tok) => !n.is_empty() && (tok == "*" || tok == n[0]) && m(&p[1..], &n[1..]),
+    // reach[j]: the pattern tokens so far can match the first j name tokens. One pass per
+    // pattern token (time |pattern| x |name|: a key full of `**` does not backtrack).
+    let mut reach = vec![false; name.len() + 1];
+    reach[0] = true;
+    for tok in pattern.split('/').filter(|s| !s.is_empty()) {
+        let mut next = vec![false; name.len() + 1];
+        if tok == "**" {
+            let mut any = false;
+            for (n, r) in next.iter_mut().zip(&reach) {
+                any |= *r;
+                *n = any;
+            }
+        } else {
+            for (j, part) in name.iter().enumerate() {
+                next[j + 1] = reach[j] && (tok == "*" || tok == *part);
+            }
         }
+        reach = next;
     }
-    m(&pat, &name)
+    reach[name.len()]
 }
 
 /// Reads the parameters that apply to node `fqn` from a parameter file.
@@ -186,8 +197,21 @@ pub fn read_params_file(path: &Path, fqn: &str) -> Result<BTreeMap<String, RawVa
         msg,
     };
     let text = std::fs::read_to_string(path).map_err(|e| ferr(e.to_string()))?;
+    parse_params_yaml(&text, path, fqn)
+}
+
+/// [`read_params_file`] of a file's text already in memory (`path` only names it in errors).
+pub fn parse_params_yaml(
+    text: &str,
+    path: &Path,
+    fqn: &str,
+) -> Result<BTreeMap<String, RawValue>, ArgError> {
+    let ferr = |msg: String| ArgError::File {
+        path: path.to_path_buf(),
+        msg,
+    };
     let y: serde_yaml::Value =
-        serde_yaml::from_str(&text).map_err(|e| ferr(format!("not valid YAML: {e}")))?;
+        serde_yaml::from_str(text).map_err(|e| ferr(format!("not valid YAML: {e}")))?;
     let top = y
         .as_mapping()
         .ok_or_else(|| ferr("expected a map of node names at the top level".into()))?;
@@ -385,6 +409,18 @@ mod tests {
         assert!(!node_pattern_matches("b", "/a/b"));
         assert!(node_pattern_matches("/*/b", "/a/b"));
         assert!(!node_pattern_matches("/a/c", "/a/b"));
+        assert!(node_pattern_matches("/**/**", "/"));
+        assert!(node_pattern_matches("/", "/"));
+        assert!(!node_pattern_matches("/*", "/"));
+        assert!(node_pattern_matches("/a/**/b/**", "/a/x/y/b"));
+        assert!(!node_pattern_matches("/a/**/c", "/a/x/y/b"));
+        // a key full of `**` against a deep name: linear, not exponential
+        let key = format!("/{}/x", vec!["**"; 200].join("/"));
+        let deep = "/a/b/c/d/e/f/g/h/i/j/k/l/m/n/o/p";
+        let t = std::time::Instant::now();
+        assert!(!node_pattern_matches(&key, deep));
+        assert!(node_pattern_matches(&key, &format!("{deep}/x")));
+        assert!(t.elapsed() < std::time::Duration::from_secs(1));
     }
 
     #[test]

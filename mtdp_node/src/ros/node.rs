@@ -587,7 +587,6 @@ pub fn start(
         };
         match params.proprio_type {
             ProprioType::JointState => {
-                let push = push;
                 spawn_subscription::<JointState, _>(
                     &mut node,
                     &t,
@@ -603,7 +602,6 @@ pub fn start(
                 )?
             }
             ProprioType::Float32MultiArray => {
-                let push = push;
                 // no header: the receive time is the stamp
                 spawn_subscription::<Float32MultiArray, _>(
                     &mut node,
