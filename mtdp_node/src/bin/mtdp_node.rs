@@ -32,14 +32,18 @@ environment: ROS_DOMAIN_ID (domain), ROS_LOCALHOST_ONLY=1 (loopback DDS), MTDP_L
 exit status: 2 with one line naming the bad argument, file or parameter; 1 other start-up failures";
 
 fn main() -> ExitCode {
-    if std::env::args().nth(1).as_deref() == Some("--params-table") {
+    let args = match env::args() {
+        Ok(a) => a,
+        Err(e) => return config_error(e),
+    };
+    if args.first().map(String::as_str) == Some("--params-table") {
         // the README's parameter table
         print!("{}", params::markdown_table());
         return ExitCode::SUCCESS;
     }
-    if std::env::args()
-        .skip(1)
-        .take_while(|a| a != "--ros-args")
+    if args
+        .iter()
+        .take_while(|a| *a != "--ros-args")
         .any(|a| a == "-h" || a == "--help")
     {
         println!(
@@ -58,7 +62,7 @@ fn main() -> ExitCode {
             }),
         )
         .init();
-    let ros = match parse_args(std::env::args().skip(1)) {
+    let ros = match parse_args(args) {
         Ok(a) => a,
         Err(e) => return config_error(e),
     };

@@ -44,6 +44,20 @@ pub fn fast_options() -> Result<FastOptions> {
     Ok(o)
 }
 
+/// The command-line arguments after the program name; one that is not UTF-8 is an error naming
+/// its position (instead of the panic of `std::env::args`).
+#[allow(dead_code)]
+pub fn args() -> Result<Vec<String>> {
+    std::env::args_os()
+        .skip(1)
+        .enumerate()
+        .map(|(i, a)| {
+            a.into_string()
+                .map_err(|a| anyhow!("argument {} ({a:?}) is not valid UTF-8", i + 1))
+        })
+        .collect()
+}
+
 /// The domain id from `ROS_DOMAIN_ID` (0 when unset).
 #[allow(dead_code)]
 pub fn domain_id() -> Result<u16> {
