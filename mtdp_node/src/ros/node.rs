@@ -586,21 +586,19 @@ pub fn start(
             }
         };
         match params.proprio_type {
-            ProprioType::JointState => {
-                spawn_subscription::<JointState, _>(
-                    &mut node,
-                    &t,
-                    params.proprio_qos,
-                    move |m| {
-                        push(
-                            lowdim_from_joint_state(&m, &names, dim)
-                                .map(|v| (stamp_ns(&m.header), v))
-                                .map_err(|e| e.to_string()),
-                        )
-                    },
-                    count_bad(&rejects, &log, anchor, &t),
-                )?
-            }
+            ProprioType::JointState => spawn_subscription::<JointState, _>(
+                &mut node,
+                &t,
+                params.proprio_qos,
+                move |m| {
+                    push(
+                        lowdim_from_joint_state(&m, &names, dim)
+                            .map(|v| (stamp_ns(&m.header), v))
+                            .map_err(|e| e.to_string()),
+                    )
+                },
+                count_bad(&rejects, &log, anchor, &t),
+            )?,
             ProprioType::Float32MultiArray => {
                 // no header: the receive time is the stamp
                 spawn_subscription::<Float32MultiArray, _>(
