@@ -402,7 +402,9 @@ fn ros_loop_lifecycle() {
             .expect("get_state answered");
         r.current_state.id
     };
-    let change = |peer: &mut Peer, id: u8, label: &str| -> bool {
+    // a transition reached `goal`: its answer said so, or (the answer to a request resent
+    // after a lost reply says "not available" from the new state) the node is there now
+    let change = |peer: &mut Peer, id: u8, label: &str, goal: u8| -> bool {
         let r: ChangeStateResponse = peer
             .call(
                 "/mtdp_node/change_state",
@@ -417,7 +419,7 @@ fn ros_loop_lifecycle() {
                 srv,
             )
             .expect("change_state answered");
-        r.success
+        r.success || state(peer) == goal
     };
     let quiet = |feeder: &Feeder, x0: f64, what: &str| {
         let t = Instant::now();
@@ -432,10 +434,20 @@ fn ros_loop_lifecycle() {
     );
     quiet(&feeder, 0.0, "unconfigured");
     assert!(
-        !change(&mut peer, Transition::TRANSITION_ACTIVATE, ""),
+        !change(
+            &mut peer,
+            Transition::TRANSITION_ACTIVATE,
+            "",
+            State::PRIMARY_STATE_ACTIVE
+        ),
         "activate from unconfigured"
     );
-    assert!(change(&mut peer, Transition::TRANSITION_CONFIGURE, ""));
+    assert!(change(
+        &mut peer,
+        Transition::TRANSITION_CONFIGURE,
+        "",
+        State::PRIMARY_STATE_INACTIVE
+    ));
     assert_eq!(state(&mut peer), State::PRIMARY_STATE_INACTIVE);
     assert!(
         node.shared.predictor.lock().is_some(),
@@ -458,17 +470,32 @@ fn ros_loop_lifecycle() {
         .collect();
     assert_eq!(labels, vec!["cleanup", "activate", "shutdown"]);
     // by label, as `ros2 lifecycle set /mtdp_node activate` may send it
-    assert!(change(&mut peer, 0, "activate"));
+    assert!(change(
+        &mut peer,
+        0,
+        "activate",
+        State::PRIMARY_STATE_ACTIVE
+    ));
     let t_active = Instant::now();
     feeder.run(200.0, 10, 60);
     let got = chunks_after(&chunks, t_active);
     assert!(got.len() >= 3, "{} chunks while active", got.len());
     // the history was cleared on activation: nothing from before it
     assert!(got.iter().all(|c| c.points[0].positions[0] >= 200.0));
-    assert!(change(&mut peer, Transition::TRANSITION_DEACTIVATE, ""));
+    assert!(change(
+        &mut peer,
+        Transition::TRANSITION_DEACTIVATE,
+        "",
+        State::PRIMARY_STATE_INACTIVE
+    ));
     std::thread::sleep(Duration::from_millis(300));
     quiet(&feeder, 300.0, "deactivated");
-    assert!(change(&mut peer, Transition::TRANSITION_CLEANUP, ""));
+    assert!(change(
+        &mut peer,
+        Transition::TRANSITION_CLEANUP,
+        "",
+        State::PRIMARY_STATE_UNCONFIGURED
+    ));
     assert_eq!(state(&mut peer), State::PRIMARY_STATE_UNCONFIGURED);
     assert!(
         node.shared.predictor.lock().is_none(),

@@ -155,13 +155,16 @@ impl Peer {
                 q,
             )
             .unwrap();
+        // the answer to any of the requests sent (a slow answer to the first one is as good:
+        // a service that is not idempotent answers a resent request differently)
         let end = Instant::now() + timeout;
+        let mut sent = Vec::new();
         while Instant::now() < end {
-            let id = client.send_request(req.clone()).ok()?;
+            sent.push(client.send_request(req.clone()).ok()?);
             let resend = Instant::now() + Duration::from_millis(500);
             while Instant::now() < resend {
                 if let Ok(Some((rid, resp))) = client.receive_response() {
-                    if rid == id {
+                    if sent.contains(&rid) {
                         return Some(resp);
                     }
                 }
