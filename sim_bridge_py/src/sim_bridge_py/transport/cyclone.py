@@ -50,6 +50,7 @@ LOOPBACK_CONFIG = """<CycloneDDS><Domain Id="any">
     <ParticipantIndex>auto</ParticipantIndex>
     <MaxAutoParticipantIndex>{max_index}</MaxAutoParticipantIndex>
     <Peers><Peer address="127.0.0.1"/></Peers>
+    <LeaseDuration>60 s</LeaseDuration>
   </Discovery>
 </Domain></CycloneDDS>"""
 
