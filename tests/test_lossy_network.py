@@ -1,7 +1,8 @@
 """The node and the bridge in a network namespace of their own whose loopback drops 20 % of the
-incoming UDP datagrams (`scripts/lossy.sh`: `unshare -n` + an nftables input rule): a PushT
-episode keeps running, chunks still arrive and are executed, held steps are counted, and no
-chunk stamped before its episode is executed. Needs root and nft (`.ci/run` installs
+incoming UDP datagrams (`scripts/lossy.sh`: `unshare -n` + an nftables input rule): PushT
+episodes keep running for longer than the DDS leases (three of 12 s: with the bridge's former
+10 s Cyclone lease the association broke after ~20 s and never came back), chunks still arrive
+and are executed, held steps are counted, and no chunk stamped before its episode is executed. Needs root and nft (`.ci/run` installs
 nftables; CI runs as root). The 50-seed comparison with a clean run is the benchmark
 `scripts/lossy.sh --loss 20 -- scripts/demo.sh --episodes 50` (docs/results.md).
 """
@@ -19,7 +20,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 NODE = Path(os.environ.get("MTDP_NODE_BIN", REPO / "target" / "release" / "mtdp_node"))
-STEPS = 80
+STEPS = 120
 
 
 def test_pusht_episode_through_a_lossy_network(tmp_path: Path) -> None:
@@ -30,7 +31,7 @@ def test_pusht_episode_through_a_lossy_network(tmp_path: Path) -> None:
     out = tmp_path / "lossy"
     res = subprocess.run(
         ["bash", "scripts/lossy.sh", "--loss", "20", "--", "bash", "scripts/demo.sh", "--node", str(NODE),
-         "--params", "config/pusht_lowdim_mtdp_i.yaml", "--episodes", "2", "--max-steps", str(STEPS),
+         "--params", "config/pusht_lowdim_mtdp_i.yaml", "--episodes", "3", "--max-steps", str(STEPS),
          "--out", str(out)],
         cwd=REPO, capture_output=True, text=True, timeout=300, check=False,
     )
@@ -41,7 +42,7 @@ def test_pusht_episode_through_a_lossy_network(tmp_path: Path) -> None:
     dropped, seen = int(m.group(1)), int(m.group(2))
     assert seen > 500 and 0.12 < dropped / seen < 0.28, (dropped, seen)
     episodes = json.loads((out / "pusht_node_results.json").read_text())["episodes"]
-    assert len(episodes) == 2
+    assert len(episodes) == 3
     for ep in episodes:
         extra = ep["extra"]
         assert ep["steps"] == STEPS or ep["success"], ep

@@ -56,7 +56,12 @@ LOOPBACK_CONFIG = """<CycloneDDS><Domain Id="any">
 
 
 def loopback_config(max_participant_index: int = 32) -> str:
-    """Cyclone XML for loopback-only, unicast-only discovery (lo has no multicast here)."""
+    """Cyclone XML for loopback-only, unicast-only discovery (lo has no multicast here).
+
+    The lease is 60 s (Cyclone's default is 10 s; RustDDS, the node's DDS, announces 50 s):
+    with a 10 s lease a few lost participant announcements (a lossy network) made the node drop
+    the bridge, and the two never matched again (tests/test_lossy_network.py).
+    """
     return LOOPBACK_CONFIG.format(max_index=max_participant_index)
 
 
