@@ -4,7 +4,7 @@ episodes keep running for longer than the DDS leases (three of 12 s: with the br
 10 s Cyclone lease the association broke after ~20 s and never came back), chunks still arrive
 and are executed, held steps are counted, and no chunk stamped before its episode is executed. Needs root and nft (`.ci/run` installs
 nftables; CI runs as root). The 50-seed comparison with a clean run is the benchmark
-`scripts/lossy.sh --loss 20 -- scripts/demo.sh --episodes 50` (docs/results.md).
+`scripts/lossy.sh --loss 20 -- scripts/demo.sh --episodes 20` (docs/robustness.md).
 """
 
 from __future__ import annotations
