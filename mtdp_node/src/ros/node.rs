@@ -381,6 +381,53 @@ where
     Ok(())
 }
 
+/// Takes converted samples of the observation sources into the history, or counts and logs
+/// why not; both the cameras and the proprio source go through it.
+struct Intake {
+    shared: Arc<Shared>,
+    clock: Arc<NodeClock>,
+    rejects: Arc<Rejects>,
+    log: RateLimitedLog,
+}
+
+impl Intake {
+    /// Source `i`'s sample from `convert` (header stamp, values) into the history; `label`
+    /// names the source in the log, which is rate-limited per `topic`. Nothing is taken (or converted) while the node is not
+    /// active.
+    fn take(
+        &self,
+        i: usize,
+        topic: &str,
+        label: &str,
+        convert: impl FnOnce() -> Result<(i64, Vec<f32>), String>,
+    ) {
+        let sh = &self.shared;
+        if !sh.active.load(Ordering::Relaxed) {
+            return; // not active (lifecycle): observations are not taken
+        }
+        let res = convert().and_then(|(stamp, v)| {
+            // under sim time before the first /clock: received "at" its own stamp
+            let recv = self.clock.now_ns().unwrap_or(stamp);
+            let sample = Sample {
+                stamp_ns: stamp,
+                recv_ns: recv,
+                data: Arc::new(v),
+            };
+            sh.buffer.lock().push(i, sample).map_err(|e| e.to_string())
+        });
+        match res {
+            Ok(()) => {
+                sh.wake.notify_all();
+            }
+            Err(e) => {
+                self.log
+                    .log(LogLevel::Error, topic, &format!("rejected {label}: {e}"));
+                self.rejects.add(i, e);
+            }
+        }
+    }
+}
+
 /// The `on_bad` of a subscription to observation source `i`: counted with the source's
 /// rejections (so `/diagnostics` reports them) and logged at most once per second.
 fn count_bad(
@@ -488,14 +535,13 @@ pub fn start(
     for (i, ((cam, h, w), t)) in layout.cameras.iter().zip(&params.image_topics).enumerate() {
         let t = topic(t);
         source_names.push(t.clone());
-        let (sh, rj, lg, (h, w), cam, ck) = (
-            shared.clone(),
-            rejects.clone(),
-            log.clone(),
-            (*h, *w),
-            cam.clone(),
-            clock.clone(),
-        );
+        let intake = Intake {
+            shared: shared.clone(),
+            clock: clock.clone(),
+            rejects: rejects.clone(),
+            log: log.clone(),
+        };
+        let ((h, w), label) = ((*h, *w), format!("image on {t} (camera `{cam}`)"));
         let tname = t.clone();
         let bad = count_bad(&rejects, &log, i, &t);
         spawn_subscription::<Image, _>(
@@ -503,39 +549,10 @@ pub fn start(
             &t,
             params.image_qos,
             move |m| {
-                if !sh.active.load(Ordering::Relaxed) {
-                    return; // not active (lifecycle): observations are not taken
-                }
-                // under sim time before the first /clock: received "at" its own stamp
-                let recv = ck.now_ns().unwrap_or_else(|| stamp_ns(&m.header));
-                let res = image_to_chw(&m, h, w)
-                    .map_err(|e| e.to_string())
-                    .and_then(|img| {
-                        sh.buffer
-                            .lock()
-                            .push(
-                                i,
-                                Sample {
-                                    stamp_ns: stamp_ns(&m.header),
-                                    recv_ns: recv,
-                                    data: Arc::new(img.data),
-                                },
-                            )
-                            .map_err(|e| e.to_string())
-                    });
-                match res {
-                    Ok(()) => {
-                        sh.wake.notify_all();
-                    }
-                    Err(e) => {
-                        lg.log(
-                            LogLevel::Error,
-                            &tname,
-                            &format!("rejected image on {tname} (camera `{cam}`): {e}"),
-                        );
-                        rj.add(i, e);
-                    }
-                }
+                intake.take(i, &tname, &label, || {
+                    let img = image_to_chw(&m, h, w).map_err(|e| e.to_string())?;
+                    Ok((stamp_ns(&m.header), img.data))
+                })
             },
             bad,
         )?;
@@ -544,47 +561,18 @@ pub fn start(
     if has_low {
         let t = topic(&params.proprio_topic);
         source_names.push(t.clone());
-        let (sh, rj, lg, dim, names) = (
-            shared.clone(),
-            rejects.clone(),
-            log.clone(),
-            layout.low_dim,
-            params.proprio_joint_names.clone(),
-        );
-        let (ck, ck2) = (clock.clone(), clock.clone());
-        let tname = t.clone();
-        let push = move |res: Result<(i64, Vec<f32>), String>| {
-            if !sh.active.load(Ordering::Relaxed) {
-                return; // not active (lifecycle): observations are not taken
-            }
-            let res = res.and_then(|(stamp, v)| {
-                let recv = ck.now_ns().unwrap_or(stamp);
-                sh.buffer
-                    .lock()
-                    .push(
-                        anchor,
-                        Sample {
-                            stamp_ns: stamp,
-                            recv_ns: recv,
-                            data: Arc::new(v),
-                        },
-                    )
-                    .map_err(|e| e.to_string())
-            });
-            match res {
-                Ok(()) => {
-                    sh.wake.notify_all();
-                }
-                Err(e) => {
-                    lg.log(
-                        LogLevel::Error,
-                        &tname,
-                        &format!("rejected proprio on {tname}: {e}"),
-                    );
-                    rj.add(anchor, e);
-                }
-            }
+        let (dim, names) = (layout.low_dim, params.proprio_joint_names.clone());
+        let intake = Intake {
+            shared: shared.clone(),
+            clock: clock.clone(),
+            rejects: rejects.clone(),
+            log: log.clone(),
         };
+        let ck2 = clock.clone();
+        let label = format!("proprio on {t}");
+        let tname = t.clone();
+        let push =
+            move |res: Result<(i64, Vec<f32>), String>| intake.take(anchor, &tname, &label, || res);
         match params.proprio_type {
             ProprioType::JointState => spawn_subscription::<JointState, _>(
                 &mut node,
