@@ -211,6 +211,7 @@ pub fn run(
         sampler: Some(spec.clone()),
         seed: 0,
         init_noise: None,
+        step_noises: None,
     };
     let chunk_runs = runs.max(1);
     let mut chunk = vec![];

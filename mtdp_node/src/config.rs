@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::diffusion::{SamplerSpec, ScheduleConfig};
 use crate::model::ModelConfig;
+use crate::vision::crop::CenterRounding;
 use crate::vision::VisionConfig;
 use crate::{Error, Result};
 
@@ -21,6 +22,41 @@ pub struct CameraSpec {
     /// Crop size (random crop in training, center crop in evaluation). `None`: no crop.
     #[serde(default)]
     pub crop: Option<(usize, usize)>,
+    /// Resize the (height, width) images to this size before cropping (antialiased bilinear,
+    /// as torchvision's `Resize`): imported policies that resize inside their encoder.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub resize: Option<(usize, usize)>,
+    /// How the evaluation center crop rounds an odd margin.
+    #[serde(default, skip_serializing_if = "is_floor")]
+    pub center_rounding: CenterRounding,
+}
+
+fn is_floor(r: &CenterRounding) -> bool {
+    *r == CenterRounding::Floor
+}
+
+impl CameraSpec {
+    /// A camera of `height` x `width` images, optionally cropped (no resize, crops rounded down).
+    pub fn new(name: impl Into<String>, height: usize, width: usize, crop: Option<(usize, usize)>) -> Self {
+        Self {
+            name: name.into(),
+            height,
+            width,
+            crop,
+            resize: None,
+            center_rounding: CenterRounding::Floor,
+        }
+    }
+
+    /// The image size the crop is taken from (after the resize, if any).
+    pub fn pre_crop_size(&self) -> (usize, usize) {
+        self.resize.unwrap_or((self.height, self.width))
+    }
+
+    /// The image size the network sees (after resize and crop).
+    pub fn network_size(&self) -> (usize, usize) {
+        self.crop.unwrap_or_else(|| self.pre_crop_size())
+    }
 }
 
 /// One low-dimensional observation vector (e.g. `agent_pos`, `robot0_eef_pos`).

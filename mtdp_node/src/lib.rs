@@ -25,6 +25,7 @@ pub mod engine;
 pub mod error;
 pub mod fast;
 pub mod import_dp;
+pub mod import_lerobot;
 pub mod model;
 pub mod nn;
 pub mod normalizer;

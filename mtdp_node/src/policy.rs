@@ -21,6 +21,7 @@ use crate::fast::FastModel;
 use crate::model::NoiseModel;
 use crate::normalizer::LinearNormalizer;
 use crate::vision::obs_encoder::ObsEncoder;
+use crate::vision::ImageNorm;
 use crate::{Error, Result};
 
 /// A batch of observation windows.
@@ -41,6 +42,10 @@ pub struct PredictOptions {
     pub seed: u64,
     /// The initial trajectory (B, horizon, action_dim) in normalized units; random if `None`.
     pub init_noise: Option<Tensor>,
+    /// The noises of the stochastic sampler steps (K, B, horizon, action_dim), used in order
+    /// instead of drawing them (K must equal the number of steps that take noise): replays a
+    /// reference run that recorded its noises. Random if `None`.
+    pub step_noises: Option<Tensor>,
 }
 
 /// What one prediction returns, in action units.
@@ -129,7 +134,20 @@ impl Policy {
         let device = vb.device().clone();
         let model = cfg.model.build(vb.pp("model"))?;
         let obs_encoder = if cfg.obs.has_images() {
-            Some(ObsEncoder::new(&cfg.obs, vb.pp("obs_encoder"))?)
+            let mut enc = ObsEncoder::new(&cfg.obs, vb.pp("obs_encoder"))?;
+            if enc.image_norm() == ImageNorm::Normalizer {
+                for (i, c) in cfg.obs.cameras.iter().enumerate() {
+                    let a = normalizer.get(&c.name).map_err(|_| {
+                        Error::config(format!(
+                            "camera `{}`: obs.vision.image_norm is `normalizer` but the \
+                             normalizer has no entry `{}` (3 per-channel values)",
+                            c.name, c.name
+                        ))
+                    })?;
+                    enc.set_image_affine(i, &a.scale, &a.offset)?;
+                }
+            }
+            Some(enc)
         } else {
             None
         };
@@ -445,6 +463,18 @@ impl Policy {
             None => randn(&mut rng, &[b, h, da], &self.device)?,
         };
         let steps: Vec<usize> = sampler.timesteps().to_vec();
+        if let Some(sn) = &opts.step_noises {
+            let k = (0..steps.len()).filter(|&i| sampler.needs_noise(i)).count();
+            if sn.dims() != [k, b, h, da] {
+                return Err(Error::input(format!(
+                    "step_noises has shape {:?}, expected ({k}, {b}, {h}, {da}): {k} of the \
+                     sampler's {} steps take noise",
+                    sn.dims(),
+                    steps.len()
+                )));
+            }
+        }
+        let mut noise_idx = 0;
         // batch 1 runs on the fast copy of the network when there is one
         let mut session = match (&self.fast, b) {
             (Some(fast), 1) => {
@@ -466,7 +496,12 @@ impl Policy {
                 }
             };
             let noise = if sampler.needs_noise(i) {
-                Some(randn(&mut rng, &[b, h, da], &self.device)?)
+                let n = match &opts.step_noises {
+                    Some(sn) => sn.get(noise_idx)?.to_dtype(DType::F32)?,
+                    None => randn(&mut rng, &[b, h, da], &self.device)?,
+                };
+                noise_idx += 1;
+                Some(n)
             } else {
                 None
             };

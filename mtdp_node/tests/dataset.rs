@@ -103,6 +103,8 @@ fn image_spec(h: usize, w: usize, cam: &str) -> ObsSpec {
             height: h,
             width: w,
             crop: None,
+            resize: None,
+            center_rounding: Default::default(),
         }],
         low_dim: vec![LowDimSpec {
             name: "agent_pos".into(),
@@ -559,6 +561,8 @@ fn config_load_builds_train_and_val_sets() {
             height: 84,
             width: 84,
             crop: None,
+            resize: None,
+            center_rounding: Default::default(),
         }],
         low_dim: vec![LowDimSpec {
             name: "robot0_eef_pos".into(),

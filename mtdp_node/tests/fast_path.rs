@@ -156,6 +156,7 @@ fn fast_chunks_match_candle_chunks() {
                 }),
                 seed: 9,
                 init_noise: None,
+                step_noises: None,
             };
             let fast = policy.sample_actions(&cond, &opts).unwrap().action_pred;
             policy.disable_fast_path();
@@ -235,6 +236,7 @@ fn half_precision_weights_stay_close() {
             }),
             seed: 3,
             init_noise: None,
+            step_noises: None,
         };
         let a = policy.sample_actions(&cond, &po).unwrap().action_pred;
         policy.disable_fast_path();
@@ -280,6 +282,7 @@ fn releasing_the_candle_network_keeps_batch_one_serving() {
         }),
         seed: 2,
         init_noise: None,
+        step_noises: None,
     };
     let before = policy.sample_actions(&cond, &po).unwrap().action_pred;
     policy.release_reference_network().unwrap();
@@ -326,6 +329,7 @@ fn every_kernel_isa_matches_candle() {
             }),
             seed: 9,
             init_noise: None,
+            step_noises: None,
         };
         let mut policy = random_policy(cfg.clone(), 11, 1);
         policy.disable_fast_path();

@@ -225,6 +225,7 @@ fn imported_policies_reproduce_the_reference_predictions() {
             }),
             seed: 0,
             init_noise: Some(exp["init_noise"].clone()),
+            step_noises: None,
         };
         let chunk = policy.predict(&obs, &opts).unwrap();
         let err = max_abs(&chunk.action_pred, &exp["action_pred"]);

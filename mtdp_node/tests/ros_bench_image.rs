@@ -32,6 +32,8 @@ fn make_image_checkpoint(dir: &Path, model: &str) -> PathBuf {
             height: 96,
             width: 96,
             crop: Some((84, 84)),
+            resize: None,
+            center_rounding: Default::default(),
         }],
         low_dim: vec![LowDimSpec {
             name: "agent_pos".into(),
@@ -42,9 +44,11 @@ fn make_image_checkpoint(dir: &Path, model: &str) -> PathBuf {
             pool: PoolHead::SpatialSoftmax {
                 num_keypoints: 32,
                 out_dim: 64,
+                temperature: 1.0,
             },
             share_rgb_model: false,
             width: 64,
+            image_norm: Default::default(),
         }),
     };
     cfg.validate().unwrap();

@@ -528,12 +528,16 @@ fn two_camera_spec(pool: PoolHead, share: bool) -> ObsSpec {
                 height: 84,
                 width: 84,
                 crop: Some((76, 76)),
+                resize: None,
+                center_rounding: Default::default(),
             },
             CameraSpec {
                 name: "robot0_eye_in_hand_image".into(),
                 height: 72,
                 width: 80,
                 crop: None,
+                resize: None,
+                center_rounding: Default::default(),
             },
         ],
         low_dim: vec![
@@ -551,6 +555,7 @@ fn two_camera_spec(pool: PoolHead, share: bool) -> ObsSpec {
             pool,
             share_rgb_model: share,
             width: 64,
+            image_norm: Default::default(),
         }),
     }
 }
@@ -607,6 +612,7 @@ fn narrow_resnet_keeps_names_and_scales_channels() -> Result<()> {
         PoolHead::SpatialSoftmax {
             num_keypoints: 16,
             out_dim: 32,
+            temperature: 1.0,
         },
         false,
     );
@@ -647,6 +653,7 @@ fn obs_encoder_layout_two_cameras_and_low_dim() -> Result<()> {
     let ss = PoolHead::SpatialSoftmax {
         num_keypoints: 32,
         out_dim: 64,
+        temperature: 1.0,
     };
     for (pool, cam_dim) in [(PoolHead::GlobalAvg, 512usize), (ss, 64)] {
         let spec = two_camera_spec(pool, false);
@@ -789,6 +796,7 @@ fn obs_encoder_backward_reaches_every_parameter() -> Result<()> {
         PoolHead::SpatialSoftmax {
             num_keypoints: 8,
             out_dim: 16,
+            temperature: 1.0,
         },
         false,
     );
@@ -876,6 +884,7 @@ fn resnet18_forward_time_84() -> Result<()> {
         PoolHead::SpatialSoftmax {
             num_keypoints: 32,
             out_dim: 64,
+            temperature: 1.0,
         },
         false,
     );

@@ -56,10 +56,19 @@ enum Cmd {
         #[arg(short, long)]
         output: PathBuf,
     },
+    /// Convert a LeRobot DiffusionPolicy folder (config.json, model.safetensors, processor
+    /// files) into our checkpoint.
+    ImportLerobot {
+        input: PathBuf,
+        #[arg(short, long)]
+        output: PathBuf,
+    },
     /// Predict action chunks for observations stored in a safetensors file.
     Predict {
         checkpoint: PathBuf,
-        /// `obs` (B, To, obs_dim) (low-dim part), one (B, To, 3, H, W) tensor per camera, optional `init_noise`.
+        /// `obs` (B, To, obs_dim) (low-dim part), one (B, To, 3, H, W) tensor per camera in
+        /// [0, 1], optional `init_noise` (B, horizon, action_dim) and `step_noises`
+        /// (K, B, horizon, action_dim): the noises of the K stochastic sampler steps, in order.
         #[arg(long)]
         input: PathBuf,
         /// Receives `action` (B, Ta, action_dim) and `action_pred` (B, horizon, action_dim).
@@ -229,6 +238,14 @@ fn run(cli: Cli) -> Result<()> {
             println!("wrote {}", output.display());
             Ok(())
         }
+        Cmd::ImportLerobot { input, output } => {
+            let meta = mtdp::import_lerobot::convert(&input, &output)?;
+            if let Some(note) = meta.get("lerobot.note") {
+                println!("note: {note}");
+            }
+            println!("wrote {}", output.display());
+            Ok(())
+        }
         Cmd::Predict {
             checkpoint,
             input,
@@ -393,13 +410,34 @@ fn info(path: &std::path::Path, json: bool) -> Result<()> {
         cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps, cfg.action_dim
     );
     for c in &cfg.obs.cameras {
+        let mut line = format!("camera {}: expects 3x{}x{} in [0, 1]", c.name, c.height, c.width);
+        if let Some((h, w)) = c.resize {
+            line.push_str(&format!(", resized to {h}x{w}"));
+        }
+        if let Some((h, w)) = c.crop {
+            line.push_str(&format!(", cropped to {h}x{w}"));
+        }
+        println!("{line}");
+    }
+    if let Some(v) = &cfg.obs.vision {
         println!(
-            "camera {}: {}x{} crop {:?}",
-            c.name, c.height, c.width, c.crop
+            "image encoder: ResNet-18 width {} ({:?}), {:?}, images mapped by {:?}{}",
+            v.width,
+            v.norm,
+            v.pool,
+            v.image_norm,
+            if v.share_rgb_model && cfg.obs.cameras.len() > 1 {
+                ", shared by the cameras"
+            } else {
+                ""
+            }
         );
     }
+    // offsets in the low-dim `obs` vector (what `mtdp predict --input` and the proprio topic carry)
+    let mut off = 0;
     for l in &cfg.obs.low_dim {
-        println!("low-dim {}: {}", l.name, l.dim);
+        println!("low-dim {}: {} values (obs[{off}..{}])", l.name, l.dim, off + l.dim);
+        off += l.dim;
     }
     let s = &cfg.sampler;
     println!(
@@ -478,6 +516,7 @@ fn predict(
         sampler: Some(sampler.resolve(&cfg.sampler)?),
         seed,
         init_noise: ts.get("init_noise").cloned(),
+        step_noises: ts.get("step_noises").cloned(),
     };
     let chunk = policy.predict(&obs, &opts)?;
     let out: Vec<(&str, Tensor)> =

@@ -46,6 +46,7 @@ impl ChunkPredictor for PolicyPredictor {
             sampler: Some(req.sampler.clone()),
             seed: req.seed,
             init_noise: None,
+            step_noises: None,
         };
         let chunk = self.policy.predict(&batch, &opts)?;
         // steps [start, start + Ta) of the predicted horizon (start: To - 1, or To for

@@ -9,7 +9,6 @@
 use candle_core::{CpuStorage, CustomOp3, DType, Layout, Shape, Tensor, D};
 use candle_nn::{Init, VarBuilder};
 
-use super::VisionNorm;
 use crate::{Error, Result};
 
 /// `nn.GroupNorm(groups, channels)` over (B, C, ...) inputs, eps 1e-5, affine.
@@ -38,11 +37,9 @@ impl GroupNorm {
         })
     }
 
-    /// The norm the ResNet uses for `channels` channels.
-    pub fn for_resnet(norm: VisionNorm, channels: usize, vb: VarBuilder) -> Result<Self> {
-        match norm {
-            VisionNorm::GroupNorm => Self::new(channels, channels / 16, vb),
-        }
+    /// The GroupNorm the ResNet uses for `channels` channels: `GroupNorm(C / 16, C)`.
+    pub fn for_resnet(channels: usize, vb: VarBuilder) -> Result<Self> {
+        Self::new(channels, channels / 16, vb)
     }
 
     /// GroupNorm, then ReLU when `relu`; the fused kernel unless `train` (or not on the CPU).

@@ -5,9 +5,14 @@
 //!
 //! 1. check the images are (N, 3, height, width) as the camera's [`CameraSpec`] says (images
 //!    from a camera of another size go through [`super::crop::fit`] first);
-//! 2. crop to [`CameraSpec::crop`]: random per image when training, center otherwise;
-//! 3. map [0, 1] to [-1, 1] (`2x - 1`, diffusion_policy's image range normalizer);
-//! 4. ResNet-18 trunk ([`super::resnet`]), then the head of [`VisionConfig::pool`]:
+//! 2. resize to [`CameraSpec::resize`] if set (antialiased bilinear, torchvision's `Resize`);
+//! 3. crop to [`CameraSpec::crop`]: random per image when training, center otherwise (rounded
+//!    as [`CameraSpec::center_rounding`] says);
+//! 4. map [0, 1] as [`VisionConfig::image_norm`] says: `2x - 1` (diffusion_policy's image
+//!    range normalizer), or a per-channel affine map from the policy's normalizer (set with
+//!    [`ObsEncoder::set_image_affine`]; per-channel affine maps commute with resizing and
+//!    cropping, so applying it here equals applying it to the raw frame);
+//! 5. ResNet-18 trunk ([`super::resnet`]), then the head of [`VisionConfig::pool`]:
 //!    global average pool (512 features) or SpatialSoftmax + Linear + ReLU (`out_dim`).
 //!
 //! The output is the per-camera features concatenated in camera order, then the low-dim
@@ -37,10 +42,10 @@ use candle_core::{Tensor, D};
 use candle_nn::VarBuilder;
 use rand::RngCore;
 
-use super::crop::{center_crop, random_crop};
+use super::crop::{center_crop_with, random_crop, resize, ResizeMode};
 use super::resnet::ResNet18;
 use super::spatial_softmax::SpatialSoftmaxHead;
-use super::{PoolHead, VisionConfig};
+use super::{ImageNorm, PoolHead, VisionConfig};
 use crate::config::{CameraSpec, ObsSpec};
 use crate::{Error, Result};
 
@@ -66,10 +71,12 @@ impl CameraNet {
             PoolHead::SpatialSoftmax {
                 num_keypoints,
                 out_dim,
-            } => Head::SpatialSoftmax(SpatialSoftmaxHead::new(
+                temperature,
+            } => Head::SpatialSoftmax(SpatialSoftmaxHead::with_temperature(
                 backbone.out_channels(),
                 *num_keypoints,
                 *out_dim,
+                *temperature,
                 vb,
             )?),
         };
@@ -95,6 +102,9 @@ pub struct ObsEncoder {
     nets: Vec<CameraNet>,
     camera_dim: usize,
     low_dim: usize,
+    image_norm: ImageNorm,
+    /// Per camera, with [`ImageNorm::Normalizer`]: (1, 3, 1, 1) scale and offset.
+    image_affines: Vec<Option<(Tensor, Tensor)>>,
 }
 
 impl ObsEncoder {
@@ -130,9 +140,34 @@ impl ObsEncoder {
             nets,
             camera_dim,
             low_dim: spec.low_dim_total(),
+            image_norm: spec.vision.as_ref().map(|v| v.image_norm).unwrap_or_default(),
+            image_affines: vec![None; spec.cameras.len()],
         })
     }
 
+    /// How images in [0, 1] are mapped before the trunk.
+    pub fn image_norm(&self) -> ImageNorm {
+        self.image_norm
+    }
+
+    /// Sets camera `idx`'s per-channel map `x * scale + offset` (3 values each), used with
+    /// [`ImageNorm::Normalizer`].
+    pub fn set_image_affine(&mut self, idx: usize, scale: &Tensor, offset: &Tensor) -> Result<()> {
+        let cam = self.cameras.get(idx).ok_or_else(|| {
+            Error::config(format!("camera index {idx} out of range"))
+        })?;
+        if scale.dims() != [3] || offset.dims() != [3] {
+            return Err(Error::config(format!(
+                "camera `{}`: the image normalizer needs 3 values per channel map, got scale \
+                 {:?} and offset {:?}",
+                cam.name,
+                scale.dims(),
+                offset.dims()
+            )));
+        }
+        self.image_affines[idx] = Some((scale.reshape((1, 3, 1, 1))?, offset.reshape((1, 3, 1, 1))?));
+        Ok(())
+    }
     /// The cameras, in input order.
     pub fn cameras(&self) -> &[CameraSpec] {
         &self.cameras
@@ -263,7 +298,7 @@ impl ObsEncoder {
             .join(", ")
     }
 
-    /// Shape check, crop and [0, 1] -> [-1, 1].
+    /// Shape check, resize, crop and the image map.
     fn preprocess(
         &self,
         idx: usize,
@@ -282,8 +317,14 @@ impl ObsEncoder {
                 x.shape()
             )));
         }
+        let x = match cam.resize {
+            Some((h, w)) if (h, w) != (cam.height, cam.width) => {
+                resize(x, h, w, ResizeMode::BilinearAntialias)?
+            }
+            _ => x.clone(),
+        };
         let x = match cam.crop {
-            None => x.clone(),
+            None => x,
             Some((h, w)) if train => {
                 let rng = rng.ok_or_else(|| {
                     Error::input(format!(
@@ -291,11 +332,23 @@ impl ObsEncoder {
                         cam.name
                     ))
                 })?;
-                random_crop(x, h, w, rng)?
+                random_crop(&x, h, w, rng)?
             }
-            Some((h, w)) => center_crop(x, h, w)?,
+            Some((h, w)) => center_crop_with(&x, h, w, cam.center_rounding)?,
         };
-        Ok(x.affine(2.0, -1.0)?)
+        match self.image_norm {
+            ImageNorm::Symmetric => Ok(x.affine(2.0, -1.0)?),
+            ImageNorm::Normalizer => {
+                let (scale, offset) = self.image_affines[idx].as_ref().ok_or_else(|| {
+                    Error::config(format!(
+                        "camera `{}`: obs.vision.image_norm is `normalizer` but the policy's \
+                         normalizer has no entry `{}`",
+                        cam.name, cam.name
+                    ))
+                })?;
+                Ok(x.broadcast_mul(scale)?.broadcast_add(offset)?)
+            }
+        }
     }
 }
 
@@ -320,11 +373,20 @@ fn check_camera(cam: &CameraSpec) -> Result<()> {
             cam.name, cam.height, cam.width
         )));
     }
-    if let Some((h, w)) = cam.crop {
-        if h == 0 || w == 0 || h > cam.height || w > cam.width {
+    if let Some((h, w)) = cam.resize {
+        if h == 0 || w == 0 {
             return Err(Error::config(format!(
-                "camera `{}`: crop {h}x{w} does not fit its {}x{} images",
-                cam.name, cam.height, cam.width
+                "camera `{}`: resize {h}x{w} must be positive",
+                cam.name
+            )));
+        }
+    }
+    let (ph, pw) = cam.pre_crop_size();
+    if let Some((h, w)) = cam.crop {
+        if h == 0 || w == 0 || h > ph || w > pw {
+            return Err(Error::config(format!(
+                "camera `{}`: crop {h}x{w} does not fit its {ph}x{pw} images",
+                cam.name
             )));
         }
     }

@@ -1,6 +1,7 @@
 //! torchvision's ResNet-18 with GroupNorm in place of BatchNorm: the image backbone of the
 //! image policies (diffusion_policy's `get_resnet("resnet18")` with `fc = Identity` and
-//! `replace_bn_with_gn`).
+//! `replace_bn_with_gn`). Imported policies that kept BatchNorm evaluate it with its running
+//! statistics ([`VisionNorm::BatchNorm`], same names plus `running_mean` / `running_var`).
 //!
 //! # Structure (input (B, 3, H, W), H = W = 84 gives the sizes in brackets)
 //!
@@ -35,10 +36,34 @@
 use candle_core::{Tensor, D};
 use candle_nn::VarBuilder;
 
+use super::batch_norm::BatchNorm;
 pub use super::conv::Conv2d;
 pub use super::group_norm::GroupNorm;
 use super::VisionNorm;
 use crate::{Error, Result};
+
+/// The norm after each convolution: GroupNorm(C / 16, C), or BatchNorm in evaluation mode.
+#[derive(Clone, Debug)]
+enum Norm {
+    Group(GroupNorm),
+    Batch(BatchNorm),
+}
+
+impl Norm {
+    fn new(norm: VisionNorm, channels: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(match norm {
+            VisionNorm::GroupNorm => Norm::Group(GroupNorm::for_resnet(channels, vb)?),
+            VisionNorm::BatchNorm => Norm::Batch(BatchNorm::new(channels, vb)?),
+        })
+    }
+
+    fn forward_t(&self, x: &Tensor, relu: bool, train: bool) -> Result<Tensor> {
+        match self {
+            Norm::Group(n) => n.forward_t(x, relu, train),
+            Norm::Batch(n) => n.forward_t(x, relu, train),
+        }
+    }
+}
 
 /// Channels of the final feature map of torchvision's ResNet-18.
 pub const RESNET18_CHANNELS: usize = 512;
@@ -50,10 +75,10 @@ pub const RESNET18_WIDTH: usize = 64;
 #[derive(Clone, Debug)]
 pub struct BasicBlock {
     conv1: Conv2d,
-    bn1: GroupNorm,
+    bn1: Norm,
     conv2: Conv2d,
-    bn2: GroupNorm,
-    downsample: Option<(Conv2d, GroupNorm)>,
+    bn2: Norm,
+    downsample: Option<(Conv2d, Norm)>,
 }
 
 impl BasicBlock {
@@ -68,16 +93,16 @@ impl BasicBlock {
             let ds = vb.pp("downsample");
             Some((
                 Conv2d::new(c_in, c_out, 1, stride, 0, ds.pp("0"))?,
-                GroupNorm::for_resnet(norm, c_out, ds.pp("1"))?,
+                Norm::new(norm, c_out, ds.pp("1"))?,
             ))
         } else {
             None
         };
         Ok(Self {
             conv1: Conv2d::new(c_in, c_out, 3, stride, 1, vb.pp("conv1"))?,
-            bn1: GroupNorm::for_resnet(norm, c_out, vb.pp("bn1"))?,
+            bn1: Norm::new(norm, c_out, vb.pp("bn1"))?,
             conv2: Conv2d::new(c_out, c_out, 3, 1, 1, vb.pp("conv2"))?,
-            bn2: GroupNorm::for_resnet(norm, c_out, vb.pp("bn2"))?,
+            bn2: Norm::new(norm, c_out, vb.pp("bn2"))?,
             downsample,
         })
     }
@@ -101,7 +126,7 @@ impl BasicBlock {
 #[derive(Clone, Debug)]
 pub struct ResNet18 {
     conv1: Conv2d,
-    bn1: GroupNorm,
+    bn1: Norm,
     layers: Vec<[BasicBlock; 2]>,
     out_channels: usize,
 }
@@ -117,14 +142,14 @@ impl ResNet18 {
     /// width, 2 width, 4 width and 8 width channels; torchvision's is 64). Every norm stays
     /// `GroupNorm(C / 16, C)`, so `width` must be a positive multiple of 16.
     pub fn with_width(norm: VisionNorm, width: usize, vb: VarBuilder) -> Result<Self> {
-        if width == 0 || !width.is_multiple_of(16) {
+        if width == 0 || (norm == VisionNorm::GroupNorm && !width.is_multiple_of(16)) {
             return Err(Error::config(format!(
                 "obs.vision.width must be a positive multiple of 16 (GroupNorm uses C / 16 \
                  groups), got {width}"
             )));
         }
         let conv1 = Conv2d::new(3, width, 7, 2, 3, vb.pp("conv1"))?;
-        let bn1 = GroupNorm::for_resnet(norm, width, vb.pp("bn1"))?;
+        let bn1 = Norm::new(norm, width, vb.pp("bn1"))?;
         let mut layers = Vec::with_capacity(4);
         let mut c_in = width;
         for (i, c_out) in [width, 2 * width, 4 * width, 8 * width]
@@ -233,4 +258,19 @@ fn max3_stride2(x: &Tensor, dim: usize) -> Result<Tensor> {
         .maximum(&pairs.narrow(dim + 1, 1, 1)?)?
         .maximum(&next.narrow(dim + 1, 0, 1)?)?;
     Ok(m.squeeze(dim + 1)?)
+}
+
+/// The torchvision name of child `idx` of `nn.Sequential(*resnet.children()[:-2])` (the trunk
+/// as LeRobot and robomimic store it): 0 `conv1`, 1 `bn1`, 4..7 `layer1..4`; the ReLU (2) and
+/// the max pool (3) have no weights, so they have no name here.
+pub fn sequential_child_name(idx: &str) -> Option<&'static str> {
+    Some(match idx {
+        "0" => "conv1",
+        "1" => "bn1",
+        "4" => "layer1",
+        "5" => "layer2",
+        "6" => "layer3",
+        "7" => "layer4",
+        _ => return None,
+    })
 }

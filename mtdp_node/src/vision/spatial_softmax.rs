@@ -4,8 +4,9 @@
 //! # Structure
 //!
 //! - [`SpatialSoftmax`] (`nets`): a 1x1 `Conv2d(C, K)` with bias turns the (B, C, h, w) map
-//!   into K keypoint maps; each is softmaxed over its h*w positions (temperature 1, robomimic's
-//!   default, not learned); the keypoint is the expected position over the grid
+//!   into K keypoint maps; each is softmaxed over its h*w positions after dividing by the
+//!   temperature (1 for LeRobot and our training; robomimic's `pool.temperature` buffer for
+//!   imported diffusion_policy encoders, read from their weights at import); the keypoint is the expected position over the grid
 //!   `pos_x = linspace(-1, 1, w)` (columns, left to right) and `pos_y = linspace(-1, 1, h)`
 //!   (rows, top to bottom), as numpy's `meshgrid` builds it (a size-1 axis sits at -1). Output
 //!   (B, 2K) laid out `[x_0, y_0, x_1, y_1, ...]` (robomimic's / LeRobot's (B, K, 2) flattened).
@@ -32,6 +33,7 @@ pub struct SpatialSoftmax {
     bias: Tensor,
     num_kp: usize,
     in_channels: usize,
+    temperature: f64,
 }
 
 impl SpatialSoftmax {
@@ -55,7 +57,19 @@ impl SpatialSoftmax {
             bias,
             num_kp,
             in_channels,
+            temperature: 1.0,
         })
+    }
+
+    /// The same layer with the logits divided by `temperature` before the softmax.
+    pub fn with_temperature(mut self, temperature: f64) -> Result<Self> {
+        if !(temperature > 0.0 && temperature.is_finite()) {
+            return Err(Error::config(format!(
+                "SpatialSoftmax temperature must be positive, got {temperature}"
+            )));
+        }
+        self.temperature = temperature;
+        Ok(self)
     }
 
     pub fn num_keypoints(&self) -> usize {
@@ -82,6 +96,11 @@ impl SpatialSoftmax {
             .weight
             .broadcast_matmul(&x.reshape((b, c, h * w))?)?
             .broadcast_add(&self.bias.reshape((self.num_kp, 1))?)?;
+        let logits = if self.temperature == 1.0 {
+            logits
+        } else {
+            (logits / self.temperature)?
+        };
         let attn = softmax_last(&logits, train)?;
         let grid = pos_grid(h, w, x.dtype(), x.device())?;
         // (B, K, hw) x (hw, 2) -> (B, K, 2) -> (B, 2K)
@@ -119,13 +138,25 @@ pub struct SpatialSoftmaxHead {
 impl SpatialSoftmaxHead {
     /// `vb` is the encoder's prefix; the head's tensors are `pool.nets.*` and `out.*` under it.
     pub fn new(in_channels: usize, num_kp: usize, out_dim: usize, vb: VarBuilder) -> Result<Self> {
+        Self::with_temperature(in_channels, num_kp, out_dim, 1.0, vb)
+    }
+
+    /// [`Self::new`] with a softmax temperature other than 1.
+    pub fn with_temperature(
+        in_channels: usize,
+        num_kp: usize,
+        out_dim: usize,
+        temperature: f64,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         if out_dim == 0 {
             return Err(Error::config(
                 "SpatialSoftmax head: out_dim must be positive",
             ));
         }
         Ok(Self {
-            pool: SpatialSoftmax::new(in_channels, num_kp, vb.pp("pool"))?,
+            pool: SpatialSoftmax::new(in_channels, num_kp, vb.pp("pool"))?
+                .with_temperature(temperature)?,
             out: Linear::new(2 * num_kp, out_dim, vb.pp("out"))?,
         })
     }

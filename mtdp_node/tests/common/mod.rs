@@ -51,3 +51,36 @@ pub fn with_prefix(ts: &HashMap<String, Tensor>, prefix: &str) -> HashMap<String
         .map(|(k, v)| (k.clone(), v.clone()))
         .collect()
 }
+
+/// A copy of fixture folder `name` in a fresh temporary folder, with every `*.zst` file
+/// decompressed (the large weight files of the importer fixtures are committed compressed; the
+/// decompressed bytes are exactly what the reference library wrote).
+pub fn unpacked_fixture_dir(name: &str) -> PathBuf {
+    let src = fixture(name);
+    let dst = std::env::temp_dir().join(format!(
+        "mtdp_fixture_{}_{}_{}",
+        name.replace('/', "_"),
+        std::process::id(),
+        NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+    ));
+    let _ = std::fs::remove_dir_all(&dst);
+    std::fs::create_dir_all(&dst).unwrap();
+    for entry in std::fs::read_dir(&src).unwrap_or_else(|e| panic!("{}: {e}", src.display())) {
+        let path = entry.unwrap().path();
+        let file = path.file_name().unwrap().to_string_lossy().into_owned();
+        match file.strip_suffix(".zst") {
+            Some(plain) => {
+                let input = std::fs::File::open(&path).unwrap();
+                let bytes = zstd::stream::decode_all(input)
+                    .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+                std::fs::write(dst.join(plain), bytes).unwrap();
+            }
+            None => {
+                std::fs::copy(&path, dst.join(&file)).unwrap();
+            }
+        }
+    }
+    dst
+}
+
+static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);

@@ -1,0 +1,193 @@
+//! Importing LeRobot DiffusionPolicy folders (tests/fixtures/lerobot/, made by LeRobot itself:
+//! scripts/fixtures/make_lerobot_fixtures.py) and reproducing LeRobot's own actions through the
+//! `mtdp` CLI: `import-lerobot`, then `predict` on the fixture's observation window and noise.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use candle_core::Device;
+use common::{assert_close, unpacked_fixture_dir};
+
+fn mtdp(args: &[&std::ffi::OsStr]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_mtdp"))
+        .args(args)
+        .output()
+        .expect("run mtdp")
+}
+
+fn ok(out: &std::process::Output, what: &str) -> String {
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "{what} failed: {}{}",
+        stdout,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    stdout
+}
+
+/// Imports fixture `name` and returns (unpacked folder, converted checkpoint).
+fn import(name: &str) -> (PathBuf, PathBuf) {
+    let dir = unpacked_fixture_dir(&format!("lerobot/{name}"));
+    let ckpt = dir.join("imported.safetensors");
+    let out = mtdp(&[
+        "import-lerobot".as_ref(),
+        dir.as_os_str(),
+        "-o".as_ref(),
+        ckpt.as_os_str(),
+    ]);
+    ok(&out, "mtdp import-lerobot");
+    (dir, ckpt)
+}
+
+/// `mtdp predict` on the fixture's io.safetensors, compared with LeRobot's `action` and
+/// `action_pred` within 1e-3 x max(1, |ref|).
+fn reproduces(name: &str) {
+    let (dir, ckpt) = import(name);
+    let io = dir.join("io.safetensors");
+    let pred = dir.join("pred.safetensors");
+    let out = mtdp(&[
+        "predict".as_ref(),
+        ckpt.as_os_str(),
+        "--input".as_ref(),
+        io.as_os_str(),
+        "--output".as_ref(),
+        pred.as_os_str(),
+    ]);
+    ok(&out, "mtdp predict");
+    let want = candle_core::safetensors::load(&io, &Device::Cpu).unwrap();
+    let got = candle_core::safetensors::load(&pred, &Device::Cpu).unwrap();
+    for key in ["action_pred", "action"] {
+        assert_close(&got[key], &want[key], 1e-3, &format!("{name} {key}"));
+    }
+    // the actions differ across the batch (the fixture is not degenerate)
+    let a = want["action"].to_vec3::<f32>().unwrap();
+    assert_ne!(a[0], a[1], "{name}: the reference actions are equal for both samples");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn gn_shared_ddim_reproduces_lerobot() {
+    reproduces("gn_shared_ddim");
+}
+
+#[test]
+fn bn_per_camera_env_reproduces_lerobot() {
+    reproduces("bn_per_camera_env");
+}
+
+#[test]
+fn ddpm_env_state_reproduces_lerobot_with_its_noises() {
+    reproduces("ddpm_env_state");
+}
+
+#[test]
+fn info_names_cameras_low_dim_layout_and_source() {
+    let (dir, ckpt) = import("bn_per_camera_env");
+    let info = ok(&mtdp(&["info".as_ref(), ckpt.as_os_str()]), "mtdp info");
+    assert!(info.contains("model: dp_unet"), "{info}");
+    assert!(info.contains("camera "), "{info}");
+    assert!(info.contains("low-dim state"), "{info}");
+    assert!(info.contains("low-dim environment_state"), "{info}");
+    assert!(info.contains("BatchNorm"), "{info}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Runs `mtdp import-lerobot` on `dir` expecting failure: status 1 and one line naming `needle`.
+fn refused(dir: &Path, needle: &str) {
+    let out = mtdp(&[
+        "import-lerobot".as_ref(),
+        dir.as_os_str(),
+        "-o".as_ref(),
+        dir.join("out.safetensors").as_os_str(),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "expected exit 1, got {:?}: {err}", out.status);
+    assert_eq!(err.trim_end().lines().count(), 1, "expected one line: {err}");
+    assert!(err.contains(needle), "expected `{needle}` in: {err}");
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(!dir.join("out.safetensors").exists());
+}
+
+fn edit_config(dir: &Path, edit: impl FnOnce(&mut serde_json::Value)) {
+    let p = dir.join("config.json");
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    edit(&mut v);
+    std::fs::write(&p, serde_json::to_string_pretty(&v).unwrap()).unwrap();
+}
+
+#[test]
+fn bad_folders_give_one_clear_line() {
+    let fresh = || unpacked_fixture_dir("lerobot/gn_shared_ddim");
+
+    let d = fresh();
+    std::fs::remove_file(d.join("config.json")).unwrap();
+    refused(&d, "no config.json");
+
+    for other in ["act", "pi0"] {
+        let d = fresh();
+        edit_config(&d, |v| v["type"] = other.into());
+        refused(&d, &format!("policy type `{other}`"));
+    }
+
+    let d = fresh();
+    edit_config(&d, |v| v["use_magic_attention"] = true.into());
+    refused(&d, "unknown field `use_magic_attention`");
+
+    let d = fresh();
+    edit_config(&d, |v| v["vision_backbone"] = "resnet50".into());
+    refused(&d, "vision_backbone `resnet50`");
+
+    let d = fresh();
+    edit_config(&d, |v| {
+        v.as_object_mut().unwrap().remove("horizon");
+    });
+    refused(&d, "`horizon` is missing");
+
+    let d = fresh();
+    edit_config(&d, |v| v["noise_scheduler_type"] = "DPMSolver".into());
+    refused(&d, "noise_scheduler_type `DPMSolver`");
+
+    // weights that do not fit the config
+    let d = fresh();
+    edit_config(&d, |v| {
+        let dims = v["down_dims"].as_array().unwrap().clone();
+        let doubled: Vec<serde_json::Value> = dims
+            .iter()
+            .map(|x| (x.as_u64().unwrap() * 2).into())
+            .collect();
+        v["down_dims"] = doubled.into();
+    });
+    refused(&d, "do not fit config.json");
+
+    // a truncated weight file
+    let d = fresh();
+    let m = d.join("model.safetensors");
+    let bytes = std::fs::read(&m).unwrap();
+    std::fs::write(&m, &bytes[..bytes.len() / 2]).unwrap();
+    refused(&d, "model.safetensors");
+
+    // statistics missing for a normalized feature
+    let d = fresh();
+    let stats = std::fs::read_dir(&d)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| {
+            p.file_name()
+                .unwrap()
+                .to_string_lossy()
+                .contains("preprocessor_step")
+        })
+        .expect("a preprocessor state file");
+    let ts = candle_core::safetensors::load(&stats, &Device::Cpu).unwrap();
+    let kept: Vec<(String, candle_core::Tensor)> = ts
+        .into_iter()
+        .filter(|(k, _)| !k.starts_with("observation.state."))
+        .collect();
+    safetensors::tensor::serialize_to_file(kept.iter().map(|(k, t)| (k.as_str(), t)), None, &stats)
+        .unwrap();
+    refused(&d, "observation.state");
+}
