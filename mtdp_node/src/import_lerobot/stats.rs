@@ -307,7 +307,12 @@ impl Stats {
                         .iter()
                         .map(|s| if inverse { *s } else { s + set.eps })
                         .collect();
-                    from_denominators(&d, mean, 1.0, key)?
+                    let constant: Vec<bool> = std.iter().map(|s| *s == 0.0).collect();
+                    let (mut sc, mut off) = from_denominators(&d, mean, 1.0, key)?;
+                    if !inverse {
+                        pin_constant(&mut sc, &mut off, &constant, 0.0);
+                    }
+                    (sc, off)
                 }
                 NormMode::MinMax | NormMode::Quantiles | NormMode::Quantile10 => {
                     let (lo, hi) = match mode {
@@ -343,7 +348,12 @@ impl Stats {
                     // y = 2 (x - lo) / d - 1 = (x - (lo + d / 2)) / (d / 2)
                     let half: Vec<f64> = d.iter().map(|v| v / 2.0).collect();
                     let centre: Vec<f64> = mn.iter().zip(&half).map(|(a, h)| a + h).collect();
-                    from_denominators(&half, &centre, 1.0, key)?
+                    let constant: Vec<bool> = mn.iter().zip(mx).map(|(a, b)| a == b).collect();
+                    let (mut sc, mut off) = from_denominators(&half, &centre, 1.0, key)?;
+                    if !inverse {
+                        pin_constant(&mut sc, &mut off, &constant, -1.0);
+                    }
+                    (sc, off)
                 }
             }
         };
@@ -354,6 +364,20 @@ impl Stats {
             scale: f32v(scale)?,
             offset: f32v(offset)?,
         })
+    }
+}
+
+/// A constant input dimension (zero std or range): LeRobot divides by its eps there, so its
+/// output at the constant is exact (0 for MEAN_STD, -1 for MIN_MAX) but `x * scale + offset`
+/// with a scale of 1e8 in f32 would lose it to rounding. Such a dimension maps every input to
+/// LeRobot's value at the constant (any other input would be ~1e8 in LeRobot, far outside
+/// what the network saw in training).
+fn pin_constant(scale: &mut [f64], offset: &mut [f64], constant: &[bool], value: f64) {
+    for ((s, o), c) in scale.iter_mut().zip(offset.iter_mut()).zip(constant) {
+        if *c {
+            *s = 0.0;
+            *o = value;
+        }
     }
 }
 
