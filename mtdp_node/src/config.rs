@@ -26,9 +26,21 @@ pub struct CameraSpec {
     /// as torchvision's `Resize`): imported policies that resize inside their encoder.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub resize: Option<(usize, usize)>,
+    /// Whether that resize antialiases (torchvision >= 0.17's default for tensors; earlier
+    /// torchvision, which diffusion_policy pins, did not antialias tensors).
+    #[serde(default = "yes", skip_serializing_if = "is_true")]
+    pub resize_antialias: bool,
     /// How the evaluation center crop rounds an odd margin.
     #[serde(default, skip_serializing_if = "is_floor")]
     pub center_rounding: CenterRounding,
+}
+
+fn yes() -> bool {
+    true
+}
+
+fn is_true(b: &bool) -> bool {
+    *b
 }
 
 fn is_floor(r: &CenterRounding) -> bool {
@@ -44,6 +56,7 @@ impl CameraSpec {
             width,
             crop,
             resize: None,
+            resize_antialias: true,
             center_rounding: CenterRounding::Floor,
         }
     }

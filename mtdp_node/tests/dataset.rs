@@ -104,6 +104,7 @@ fn image_spec(h: usize, w: usize, cam: &str) -> ObsSpec {
             width: w,
             crop: None,
             resize: None,
+            resize_antialias: true,
             center_rounding: Default::default(),
         }],
         low_dim: vec![LowDimSpec {
@@ -562,6 +563,7 @@ fn config_load_builds_train_and_val_sets() {
             width: 84,
             crop: None,
             resize: None,
+            resize_antialias: true,
             center_rounding: Default::default(),
         }],
         low_dim: vec![LowDimSpec {

@@ -33,6 +33,7 @@ fn make_image_checkpoint(dir: &Path, model: &str) -> PathBuf {
             width: 96,
             crop: Some((84, 84)),
             resize: None,
+            resize_antialias: true,
             center_rounding: Default::default(),
         }],
         low_dim: vec![LowDimSpec {

@@ -10,7 +10,7 @@
 mod ros_common;
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use ros2_client::ParameterValue;
@@ -52,28 +52,6 @@ fn make_checkpoint(dir: &Path, model: &str, preset: &str) -> PathBuf {
     p
 }
 
-/// The node process; killed on drop.
-struct NodeProc(Child);
-impl Drop for NodeProc {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn spawn_node(domain: u16, params: &Path) -> NodeProc {
-    let child = Command::new(env!("CARGO_BIN_EXE_mtdp_node"))
-        .args(["--ros-args", "--params-file"])
-        .arg(params)
-        .env("ROS_DOMAIN_ID", domain.to_string())
-        .env("ROS_LOCALHOST_ONLY", "1")
-        .stdout(Stdio::null())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("spawn mtdp_node");
-    NodeProc(child)
-}
-
 /// A node serving `params` on `domain`, and the test's peer there with what every test here
 /// starts from: the action chunks it receives and a `/joint_states` publisher.
 struct Served {
@@ -85,7 +63,7 @@ struct Served {
 }
 
 fn serve(domain: u16, params: &Path) -> Served {
-    let node = spawn_node(domain, params);
+    let node = spawn_node_binary(domain, params);
     let mut peer = Peer::new(domain);
     let chunks = peer.collect::<JointTrajectory>("/mtdp_node/action_chunk", reliable(10));
     let js = peer.publisher::<JointState>("/joint_states", best_effort(10));

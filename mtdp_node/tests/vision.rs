@@ -529,6 +529,7 @@ fn two_camera_spec(pool: PoolHead, share: bool) -> ObsSpec {
                 width: 84,
                 crop: Some((76, 76)),
                 resize: None,
+                resize_antialias: true,
                 center_rounding: Default::default(),
             },
             CameraSpec {
@@ -537,6 +538,7 @@ fn two_camera_spec(pool: PoolHead, share: bool) -> ObsSpec {
                 width: 80,
                 crop: None,
                 resize: None,
+                resize_antialias: true,
                 center_rounding: Default::default(),
             },
         ],

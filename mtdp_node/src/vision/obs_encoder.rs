@@ -5,7 +5,8 @@
 //!
 //! 1. check the images are (N, 3, height, width) as the camera's [`CameraSpec`] says (images
 //!    from a camera of another size go through [`super::crop::fit`] first);
-//! 2. resize to [`CameraSpec::resize`] if set (antialiased bilinear, torchvision's `Resize`);
+//! 2. resize to [`CameraSpec::resize`] if set (bilinear as torchvision's `Resize`, antialiased
+//!    unless [`CameraSpec::resize_antialias`] is off);
 //! 3. crop to [`CameraSpec::crop`]: random per image when training, center otherwise (rounded
 //!    as [`CameraSpec::center_rounding`] says);
 //! 4. map [0, 1] as [`VisionConfig::image_norm`] says: `2x - 1` (diffusion_policy's image
@@ -319,7 +320,12 @@ impl ObsEncoder {
         }
         let x = match cam.resize {
             Some((h, w)) if (h, w) != (cam.height, cam.width) => {
-                resize(x, h, w, ResizeMode::BilinearAntialias)?
+                let mode = if cam.resize_antialias {
+                    ResizeMode::BilinearAntialias
+                } else {
+                    ResizeMode::Bilinear
+                };
+                resize(x, h, w, mode)?
             }
             _ => x.clone(),
         };

@@ -84,3 +84,17 @@ pub fn unpacked_fixture_dir(name: &str) -> PathBuf {
 }
 
 static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
+/// Fixture file `name` (committed as `name.zst`) decompressed into a fresh temporary file.
+pub fn unpacked_fixture_file(name: &str) -> PathBuf {
+    let src = fixture(&format!("{name}.zst"));
+    let input = std::fs::File::open(&src).unwrap_or_else(|e| panic!("{}: {e}", src.display()));
+    let bytes = zstd::stream::decode_all(input).unwrap_or_else(|e| panic!("{}: {e}", src.display()));
+    let dst = std::env::temp_dir().join(format!(
+        "mtdp_fixture_{}_{}_{name}",
+        std::process::id(),
+        NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+    ));
+    std::fs::write(&dst, bytes).unwrap();
+    dst
+}

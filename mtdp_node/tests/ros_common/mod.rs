@@ -330,3 +330,28 @@ pub fn start_node_with(domain: u16, extra: &[(&str, RawValue)]) -> RunningNode {
     std::mem::forget(ctx); // keep the participant for the whole test process
     node
 }
+
+/// A `mtdp_node` binary process; killed on drop.
+pub struct NodeProc(pub std::process::Child);
+
+impl Drop for NodeProc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Starts the real `mtdp_node` binary with `--ros-args --params-file params` on `domain`
+/// (loopback only; its stderr goes to the test's).
+pub fn spawn_node_binary(domain: u16, params: &std::path::Path) -> NodeProc {
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_mtdp_node"))
+        .args(["--ros-args", "--params-file"])
+        .arg(params)
+        .env("ROS_DOMAIN_ID", domain.to_string())
+        .env("ROS_LOCALHOST_ONLY", "1")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::inherit())
+        .spawn()
+        .expect("spawn mtdp_node");
+    NodeProc(child)
+}
