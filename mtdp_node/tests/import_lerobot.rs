@@ -84,6 +84,55 @@ fn ddpm_env_state_reproduces_lerobot_with_its_noises() {
 }
 
 #[test]
+fn legacy_in_model_stats_reproduces_lerobot_0_3() {
+    reproduces("legacy_in_model_stats");
+}
+
+/// LeRobot 0.3 may save the action statistics only under `normalize_targets` (see stats.rs):
+/// the importer finds them there and predicts the same.
+#[test]
+fn legacy_action_stats_under_normalize_targets_only() {
+    let dir = unpacked_fixture_dir("lerobot/legacy_in_model_stats");
+    let m = dir.join("model.safetensors");
+    let ts = candle_core::safetensors::load(&m, &Device::Cpu).unwrap();
+    assert!(ts.keys().any(|k| k.starts_with("unnormalize_outputs.buffer_action.")));
+    assert!(ts.keys().any(|k| k.starts_with("normalize_targets.buffer_action.")));
+    let kept: Vec<(String, candle_core::Tensor)> = ts
+        .into_iter()
+        .filter(|(k, _)| !k.starts_with("unnormalize_outputs."))
+        .collect();
+    safetensors::tensor::serialize_to_file(kept.iter().map(|(k, t)| (k.as_str(), t)), None, &m)
+        .unwrap();
+    let ckpt = dir.join("imported.safetensors");
+    ok(
+        &mtdp(&[
+            "import-lerobot".as_ref(),
+            dir.as_os_str(),
+            "-o".as_ref(),
+            ckpt.as_os_str(),
+        ]),
+        "mtdp import-lerobot",
+    );
+    let io = dir.join("io.safetensors");
+    let pred = dir.join("pred.safetensors");
+    ok(
+        &mtdp(&[
+            "predict".as_ref(),
+            ckpt.as_os_str(),
+            "--input".as_ref(),
+            io.as_os_str(),
+            "--output".as_ref(),
+            pred.as_os_str(),
+        ]),
+        "mtdp predict",
+    );
+    let want = candle_core::safetensors::load(&io, &Device::Cpu).unwrap();
+    let got = candle_core::safetensors::load(&pred, &Device::Cpu).unwrap();
+    assert_close(&got["action"], &want["action"], 1e-3, "legacy action (targets' stats)");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
 fn info_names_cameras_low_dim_layout_and_source() {
     let (dir, ckpt) = import("bn_per_camera_env");
     let info = ok(&mtdp(&["info".as_ref(), ckpt.as_os_str()]), "mtdp info");

@@ -6,7 +6,8 @@
 //!   feature types and the `norm_map` (which take precedence over `config.json`'s mapping),
 //!   and optionally `normalize_observation_keys`.
 //! - Before v0.4: buffers inside `model.safetensors`, `normalize_inputs.buffer_<key with _ for
-//!   .>.<stat>` and `unnormalize_outputs.buffer_action.<stat>`.
+//!   .>.<stat>` and `unnormalize_outputs.buffer_action.<stat>` (or, where 0.3 did not save that
+//!   one, `normalize_targets.buffer_action.<stat>`, the same values).
 //!
 //! The formulas differ between the two (both read from LeRobot's sources):
 //! - v0.4+: MEAN_STD `(x - mean) / (std + eps)`, MIN_MAX `2 (x - min) / d - 1` with
@@ -207,7 +208,16 @@ impl Stats {
             })
         };
         let inputs = legacy("normalize_inputs.buffer_")?;
-        let outputs = legacy("unnormalize_outputs.buffer_")?;
+        let mut outputs = legacy("unnormalize_outputs.buffer_")?;
+        // LeRobot 0.3 drops `unnormalize_outputs.buffer_action.*` on save when it shares memory
+        // with `normalize_targets` (statistics given as numpy arrays, the training path), and
+        // loads it back as inf; the same statistics are in `normalize_targets`.
+        if !outputs.stats.contains_key("action") {
+            let targets = legacy("normalize_targets.buffer_")?;
+            if let Some(a) = targets.stats.get("action") {
+                outputs.stats.insert("action".into(), a.clone());
+            }
+        }
         if inputs.stats.is_empty() && outputs.stats.is_empty() {
             return Err(Error::checkpoint(
                 dir,
