@@ -141,6 +141,10 @@ fn info_names_cameras_low_dim_layout_and_source() {
     assert!(info.contains("low-dim state"), "{info}");
     assert!(info.contains("low-dim environment_state"), "{info}");
     assert!(info.contains("BatchNorm"), "{info}");
+    assert!(
+        info.contains("imported from: ") && info.contains("LeRobot policy folder, statistics processors"),
+        "{info}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -829,6 +829,13 @@ fn obs_encoder_backward_reaches_every_parameter() -> Result<()> {
     assert_eq!(data.len(), 2 * (60 + 4));
     let mut missing = Vec::new();
     for (name, var) in data.iter() {
+        // The keypoint conv's bias adds one constant per keypoint map before a softmax over
+        // the map's positions, which a constant does not change: its gradient is zero by
+        // construction (what is left is rounding), so only its presence is checked.
+        if name.ends_with(".pool.nets.bias") {
+            assert!(grads.get(var.as_tensor()).is_some(), "{name}: no gradient");
+            continue;
+        }
         match grads.get(var.as_tensor()) {
             Some(g) => {
                 assert_eq!(g.dims(), var.dims(), "{name}");

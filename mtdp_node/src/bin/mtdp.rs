@@ -383,6 +383,7 @@ fn run(cli: Cli) -> Result<()> {
 fn info(path: &std::path::Path, json: bool) -> Result<()> {
     let ck = Checkpoint::load(path, &Device::Cpu)?;
     let cfg = ck.config.clone();
+    let meta = ck.metadata.clone();
     let n_params: usize = ck
         .tensors
         .iter()
@@ -396,6 +397,29 @@ fn info(path: &std::path::Path, json: bool) -> Result<()> {
         return Ok(());
     }
     println!("checkpoint: {}", path.display());
+    if let Some(src) = meta.get("mtdp.source") {
+        let kind = if meta.contains_key("mtdp.lerobot.config") {
+            format!(
+                "a LeRobot policy folder, statistics {}",
+                meta.get("mtdp.lerobot.stats_layout")
+                    .map(String::as_str)
+                    .unwrap_or("?")
+            )
+        } else if meta.contains_key("mtdp.dp.cfg") {
+            format!(
+                "a diffusion_policy checkpoint, {} weights",
+                meta.get("mtdp.state_dict").map(String::as_str).unwrap_or("?")
+            )
+        } else {
+            "imported".to_string()
+        };
+        println!("imported from: {src} ({kind})");
+    }
+    for key in ["mtdp.lerobot.note", "mtdp.dp.note"] {
+        if let Some(note) = meta.get(key) {
+            println!("note: {note}");
+        }
+    }
     println!(
         "model: {}{}",
         cfg.model.family(),
