@@ -5,32 +5,12 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use candle_core::Device;
-use common::{assert_close, unpacked_fixture_dir};
+use common::{assert_close, run_mtdp as mtdp, succeeded as ok, unpacked_fixture_dir};
 
-fn mtdp(args: &[&std::ffi::OsStr]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_mtdp"))
-        .args(args)
-        .output()
-        .expect("run mtdp")
-}
-
-fn ok(out: &std::process::Output, what: &str) -> String {
-    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
-    assert!(
-        out.status.success(),
-        "{what} failed: {}{}",
-        stdout,
-        String::from_utf8_lossy(&out.stderr)
-    );
-    stdout
-}
-
-/// Imports fixture `name` and returns (unpacked folder, converted checkpoint).
-fn import(name: &str) -> (PathBuf, PathBuf) {
-    let dir = unpacked_fixture_dir(&format!("lerobot/{name}"));
+/// `mtdp import-lerobot dir`: the converted checkpoint's path.
+fn import_dir(dir: &Path) -> PathBuf {
     let ckpt = dir.join("imported.safetensors");
     let out = mtdp(&[
         "import-lerobot".as_ref(),
@@ -39,13 +19,20 @@ fn import(name: &str) -> (PathBuf, PathBuf) {
         ckpt.as_os_str(),
     ]);
     ok(&out, "mtdp import-lerobot");
+    ckpt
+}
+
+/// Imports fixture `name` and returns (unpacked folder, converted checkpoint).
+fn import(name: &str) -> (PathBuf, PathBuf) {
+    let dir = unpacked_fixture_dir(&format!("lerobot/{name}"));
+    let ckpt = import_dir(&dir);
     (dir, ckpt)
 }
 
-/// `mtdp predict` on the fixture's io.safetensors, compared with LeRobot's `action` and
-/// `action_pred` within 1e-3 x max(1, |ref|).
-fn reproduces(name: &str) {
-    let (dir, ckpt) = import(name);
+type Tensors = std::collections::HashMap<String, candle_core::Tensor>;
+
+/// `mtdp predict` on the folder's io.safetensors: (LeRobot's tensors, ours).
+fn predict_io(dir: &Path, ckpt: &Path) -> (Tensors, Tensors) {
     let io = dir.join("io.safetensors");
     let pred = dir.join("pred.safetensors");
     let out = mtdp(&[
@@ -59,6 +46,14 @@ fn reproduces(name: &str) {
     ok(&out, "mtdp predict");
     let want = candle_core::safetensors::load(&io, &Device::Cpu).unwrap();
     let got = candle_core::safetensors::load(&pred, &Device::Cpu).unwrap();
+    (want, got)
+}
+
+/// `mtdp predict` on the fixture's io.safetensors, compared with LeRobot's `action` and
+/// `action_pred` within 1e-3 x max(1, |ref|).
+fn reproduces(name: &str) {
+    let (dir, ckpt) = import(name);
+    let (want, got) = predict_io(&dir, &ckpt);
     for key in ["action_pred", "action"] {
         assert_close(&got[key], &want[key], 1e-3, &format!("{name} {key}"));
     }
@@ -103,31 +98,8 @@ fn legacy_action_stats_under_normalize_targets_only() {
         .collect();
     safetensors::tensor::serialize_to_file(kept.iter().map(|(k, t)| (k.as_str(), t)), None, &m)
         .unwrap();
-    let ckpt = dir.join("imported.safetensors");
-    ok(
-        &mtdp(&[
-            "import-lerobot".as_ref(),
-            dir.as_os_str(),
-            "-o".as_ref(),
-            ckpt.as_os_str(),
-        ]),
-        "mtdp import-lerobot",
-    );
-    let io = dir.join("io.safetensors");
-    let pred = dir.join("pred.safetensors");
-    ok(
-        &mtdp(&[
-            "predict".as_ref(),
-            ckpt.as_os_str(),
-            "--input".as_ref(),
-            io.as_os_str(),
-            "--output".as_ref(),
-            pred.as_os_str(),
-        ]),
-        "mtdp predict",
-    );
-    let want = candle_core::safetensors::load(&io, &Device::Cpu).unwrap();
-    let got = candle_core::safetensors::load(&pred, &Device::Cpu).unwrap();
+    let ckpt = import_dir(&dir);
+    let (want, got) = predict_io(&dir, &ckpt);
     assert_close(&got["action"], &want["action"], 1e-3, "legacy action (targets' stats)");
     let _ = std::fs::remove_dir_all(&dir);
 }

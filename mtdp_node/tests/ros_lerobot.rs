@@ -9,7 +9,6 @@ mod ros_common;
 
 use std::collections::HashMap;
 use std::path::Path;
-use std::process::Command;
 use std::time::{Duration, Instant};
 
 use candle_core::{Device, Tensor};
@@ -43,16 +42,7 @@ fn state(step: usize) -> Vec<f64> {
 }
 
 fn mtdp(args: &[&std::ffi::OsStr]) {
-    let out = Command::new(env!("CARGO_BIN_EXE_mtdp"))
-        .args(args)
-        .output()
-        .expect("run mtdp");
-    assert!(
-        out.status.success(),
-        "mtdp {:?}: {}",
-        args,
-        String::from_utf8_lossy(&out.stderr)
-    );
+    common::succeeded(&common::run_mtdp(args), "mtdp");
 }
 
 /// `mtdp predict` with `seed` on the two published steps: the executed actions (Ta, A).

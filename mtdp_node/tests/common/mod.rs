@@ -98,3 +98,23 @@ pub fn unpacked_fixture_file(name: &str) -> PathBuf {
     std::fs::write(&dst, bytes).unwrap();
     dst
 }
+
+/// Runs the `mtdp` CLI binary of this build with `args`.
+pub fn run_mtdp(args: &[&std::ffi::OsStr]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_mtdp"))
+        .args(args)
+        .output()
+        .expect("run mtdp")
+}
+
+/// The stdout of a successful run; panics with its output otherwise.
+pub fn succeeded(out: &std::process::Output, what: &str) -> String {
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "{what} failed: {}{}",
+        stdout,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    stdout
+}
