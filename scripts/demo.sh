@@ -2,9 +2,10 @@
 # The main job: simulated episodes driven by the Rust policy node over ROS 2 topics.
 #   scripts/demo.sh [--task pusht|lift|...] [--model mtdp|mtdp_i|dp_transformer|...] [--obs lowdim|image]
 #                   [--episodes N] [--params FILE] [--sim-config FILE] [--out DIR] [--seed S]
-#                   [--checkpoint F] [--sampler ddpm|ddim|dpmpp --steps N] [--lockstep] [--max-steps N]
+#                   [--checkpoint F] [--sampler ddpm|ddim|dpmpp --steps N] [--spacing leading|trailing|linspace]
+#                   [--lockstep] [--max-steps N]
 #                   [--node BIN]
-# --checkpoint / --sampler / --steps override the parameter file (`-p name:=value`).
+# --checkpoint / --sampler / --steps / --spacing override the parameter file (`-p name:=value`).
 # Starts target/release/mtdp_node with config/pusht_<obs>_<model>.yaml (PushT; the image policies
 # see 64x64 frames, so --obs image defaults the bridge to config/sim/pusht_64.yaml) or
 # config/robosuite_<task>_<model>.yaml (robosuite tasks) on loopback DDS with a fresh
@@ -15,7 +16,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 task=pusht model=mtdp obs=lowdim episodes=3 out=out/demo params="" seed=100000
-checkpoint="" sampler="" steps="" sim_config="" lockstep=0 max_steps="" node=target/release/mtdp_node
+checkpoint="" sampler="" steps="" spacing="" sim_config="" lockstep=0 max_steps="" node=target/release/mtdp_node
 while [ $# -gt 0 ]; do
   case "$1" in
     --task) task=$2; shift 2 ;;
@@ -29,6 +30,7 @@ while [ $# -gt 0 ]; do
     --checkpoint) checkpoint=$2; shift 2 ;;
     --sampler) sampler=$2; shift 2 ;;
     --steps) steps=$2; shift 2 ;;
+    --spacing) spacing=$2; shift 2 ;;
     --lockstep) lockstep=1; shift ;;
     --max-steps) max_steps=$2; shift 2 ;;
     --node) node=$2; shift 2 ;;
@@ -62,6 +64,7 @@ overrides=()
 [ -z "$checkpoint" ] || overrides+=(-p "checkpoint:=$checkpoint")
 [ -z "$sampler" ] || overrides+=(-p "sampler:=$sampler")
 [ -z "$steps" ] || overrides+=(-p "num_inference_steps:=$steps")
+[ -z "$spacing" ] || overrides+=(-p "timestep_spacing:=$spacing")
 [ -z "$max_steps" ] || sim_args+=(--max-steps "$max_steps")
 if [ "$lockstep" = 1 ]; then
   overrides+=(-p "use_sim_time:=true")

@@ -49,7 +49,12 @@ fn is_floor(r: &CenterRounding) -> bool {
 
 impl CameraSpec {
     /// A camera of `height` x `width` images, optionally cropped (no resize, crops rounded down).
-    pub fn new(name: impl Into<String>, height: usize, width: usize, crop: Option<(usize, usize)>) -> Self {
+    pub fn new(
+        name: impl Into<String>,
+        height: usize,
+        width: usize,
+        crop: Option<(usize, usize)>,
+    ) -> Self {
         Self {
             name: name.into(),
             height,

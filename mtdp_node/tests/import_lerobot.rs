@@ -59,7 +59,10 @@ fn reproduces(name: &str) {
     }
     // the actions differ across the batch (the fixture is not degenerate)
     let a = want["action"].to_vec3::<f32>().unwrap();
-    assert_ne!(a[0], a[1], "{name}: the reference actions are equal for both samples");
+    assert_ne!(
+        a[0], a[1],
+        "{name}: the reference actions are equal for both samples"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -90,8 +93,12 @@ fn legacy_action_stats_under_normalize_targets_only() {
     let dir = unpacked_fixture_dir("lerobot/legacy_in_model_stats");
     let m = dir.join("model.safetensors");
     let ts = candle_core::safetensors::load(&m, &Device::Cpu).unwrap();
-    assert!(ts.keys().any(|k| k.starts_with("unnormalize_outputs.buffer_action.")));
-    assert!(ts.keys().any(|k| k.starts_with("normalize_targets.buffer_action.")));
+    assert!(ts
+        .keys()
+        .any(|k| k.starts_with("unnormalize_outputs.buffer_action.")));
+    assert!(ts
+        .keys()
+        .any(|k| k.starts_with("normalize_targets.buffer_action.")));
     let kept: Vec<(String, candle_core::Tensor)> = ts
         .into_iter()
         .filter(|(k, _)| !k.starts_with("unnormalize_outputs."))
@@ -100,7 +107,12 @@ fn legacy_action_stats_under_normalize_targets_only() {
         .unwrap();
     let ckpt = import_dir(&dir);
     let (want, got) = predict_io(&dir, &ckpt);
-    assert_close(&got["action"], &want["action"], 1e-3, "legacy action (targets' stats)");
+    assert_close(
+        &got["action"],
+        &want["action"],
+        1e-3,
+        "legacy action (targets' stats)",
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -114,7 +126,8 @@ fn info_names_cameras_low_dim_layout_and_source() {
     assert!(info.contains("low-dim environment_state"), "{info}");
     assert!(info.contains("BatchNorm"), "{info}");
     assert!(
-        info.contains("imported from: ") && info.contains("LeRobot policy folder, statistics processors"),
+        info.contains("imported from: ")
+            && info.contains("LeRobot policy folder, statistics processors"),
         "{info}"
     );
     let _ = std::fs::remove_dir_all(&dir);
@@ -129,8 +142,17 @@ fn refused(dir: &Path, needle: &str) {
         dir.join("out.safetensors").as_os_str(),
     ]);
     let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(1), "expected exit 1, got {:?}: {err}", out.status);
-    assert_eq!(err.trim_end().lines().count(), 1, "expected one line: {err}");
+    assert_eq!(
+        out.status.code(),
+        Some(1),
+        "expected exit 1, got {:?}: {err}",
+        out.status
+    );
+    assert_eq!(
+        err.trim_end().lines().count(),
+        1,
+        "expected one line: {err}"
+    );
     assert!(err.contains(needle), "expected `{needle}` in: {err}");
     assert!(!err.contains("panicked"), "{err}");
     assert!(!dir.join("out.safetensors").exists());

@@ -38,7 +38,13 @@ fn pixels(cam: usize, step: usize) -> Vec<u8> {
 fn state(step: usize) -> Vec<f64> {
     // inside the fixture's statistics; dimension 3 is constant (0.25) in them
     let s = step as f64;
-    vec![1.0 + 0.3 * s, -0.8 + 0.1 * s, 0.2 - 0.4 * s, 0.25, -1.0 + 0.5 * s]
+    vec![
+        1.0 + 0.3 * s,
+        -0.8 + 0.1 * s,
+        0.2 - 0.4 * s,
+        0.25,
+        -1.0 + 0.5 * s,
+    ]
 }
 
 fn mtdp(args: &[&std::ffi::OsStr]) {
@@ -52,8 +58,14 @@ fn predict(dir: &Path, ckpt: &Path, seed: u64) -> Vec<Vec<f32>> {
     for (cam, name) in ["top", "wrist"].iter().enumerate() {
         let mut frames = Vec::new();
         for step in 0..2 {
-            let hwc: Vec<f32> = pixels(cam, step).iter().map(|b| *b as f32 / 255.0).collect();
-            let t = Tensor::from_vec(hwc, (H, W, 3), &dev).unwrap().permute((2, 0, 1)).unwrap();
+            let hwc: Vec<f32> = pixels(cam, step)
+                .iter()
+                .map(|b| *b as f32 / 255.0)
+                .collect();
+            let t = Tensor::from_vec(hwc, (H, W, 3), &dev)
+                .unwrap()
+                .permute((2, 0, 1))
+                .unwrap();
             frames.push(t);
         }
         ts.insert(
@@ -62,7 +74,10 @@ fn predict(dir: &Path, ckpt: &Path, seed: u64) -> Vec<Vec<f32>> {
         );
     }
     let obs: Vec<f32> = (0..2).flat_map(state).map(|v| v as f32).collect();
-    ts.insert("obs".into(), Tensor::from_vec(obs, (1, 2, 5), &dev).unwrap());
+    ts.insert(
+        "obs".into(),
+        Tensor::from_vec(obs, (1, 2, 5), &dev).unwrap(),
+    );
     let input = dir.join(format!("in_{seed}.safetensors"));
     let output = dir.join(format!("out_{seed}.safetensors"));
     candle_core::safetensors::save(&ts, &input).unwrap();
@@ -86,7 +101,12 @@ fn max_diff(chunk: &JointTrajectory, want: &[Vec<f32>]) -> f64 {
         .points
         .iter()
         .zip(want)
-        .flat_map(|(p, w)| p.positions.iter().zip(w).map(|(a, b)| (a - *b as f64).abs()))
+        .flat_map(|(p, w)| {
+            p.positions
+                .iter()
+                .zip(w)
+                .map(|(a, b)| (a - *b as f64).abs())
+        })
         .fold(0.0, f64::max)
 }
 
@@ -123,7 +143,10 @@ fn ros_node_serves_an_imported_lerobot_policy() {
     // the node is up and matched once its diagnostics arrive
     let t0 = Instant::now();
     while diags.lock().is_empty() {
-        assert!(t0.elapsed() < Duration::from_secs(60), "no /diagnostics from the node");
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "no /diagnostics from the node"
+        );
         std::thread::sleep(Duration::from_millis(100));
     }
     std::thread::sleep(Duration::from_millis(1000));
@@ -136,7 +159,8 @@ fn ros_node_serves_an_imported_lerobot_policy() {
             img.data = pixels(cam, step);
             p.publish(img).unwrap();
         }
-        js.publish(joints(stamp, &STATE_NAMES, &state(step))).unwrap();
+        js.publish(joints(stamp, &STATE_NAMES, &state(step)))
+            .unwrap();
         std::thread::sleep(Duration::from_millis(100));
     }
     let t1 = Instant::now();
@@ -144,7 +168,10 @@ fn ros_node_serves_an_imported_lerobot_policy() {
         if let Some(c) = chunks_after(&chunks, start).into_iter().next() {
             break c;
         }
-        assert!(t1.elapsed() < Duration::from_secs(30), "no chunk from the node");
+        assert!(
+            t1.elapsed() < Duration::from_secs(30),
+            "no chunk from the node"
+        );
         std::thread::sleep(Duration::from_millis(20));
     };
     let same = max_diff(&first, &predict(&dir, &ckpt, SEED));

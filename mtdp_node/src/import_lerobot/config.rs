@@ -203,7 +203,9 @@ impl<'a> Fields<'a> {
     fn positive(&self, key: &str) -> Result<usize> {
         let v = self.usize(key)?;
         if v == 0 {
-            return Err(Error::config(format!("config.json: `{key}` must be positive")));
+            return Err(Error::config(format!(
+                "config.json: `{key}` must be positive"
+            )));
         }
         Ok(v)
     }
@@ -215,7 +217,8 @@ impl<'a> Fields<'a> {
     }
     fn bool(&self, key: &str) -> Result<bool> {
         let v = self.get(key)?;
-        v.as_bool().ok_or_else(|| Self::bad(key, "true or false", v))
+        v.as_bool()
+            .ok_or_else(|| Self::bad(key, "true or false", v))
     }
     fn str(&self, key: &str) -> Result<&'a str> {
         let v = self.get(key)?;

@@ -57,7 +57,10 @@ pub type Imported = crate::import_dp::Imported;
 pub fn import_lerobot_dir(dir: &Path) -> Result<Imported> {
     let cfg_path = dir.join("config.json");
     if !dir.is_dir() {
-        return Err(Error::checkpoint(dir, "not a folder (a LeRobot policy is a folder with config.json and model.safetensors)"));
+        return Err(Error::checkpoint(
+            dir,
+            "not a folder (a LeRobot policy is a folder with config.json and model.safetensors)",
+        ));
     }
     let text = std::fs::read_to_string(&cfg_path).map_err(|e| {
         if e.kind() == std::io::ErrorKind::NotFound {
@@ -76,7 +79,10 @@ pub fn import_lerobot_dir(dir: &Path) -> Result<Imported> {
     let cfg = LeRobotConfig::parse(&text).map_err(|e| Error::checkpoint(dir, e.to_string()))?;
     let model_path = dir.join("model.safetensors");
     if !model_path.exists() {
-        return Err(Error::checkpoint(dir, "no model.safetensors beside config.json"));
+        return Err(Error::checkpoint(
+            dir,
+            "no model.safetensors beside config.json",
+        ));
     }
     let raw = candle_core::safetensors::load(&model_path, &Device::Cpu)
         .map_err(|e| Error::checkpoint(&model_path, format!("cannot read the weights: {e}")))?;
@@ -134,7 +140,11 @@ pub fn convert(input: &Path, output: &Path) -> Result<BTreeMap<String, String>> 
 
 type Mapped = (PolicyConfig, BTreeMap<String, Tensor>, Vec<String>);
 
-fn map(cfg: &LeRobotConfig, raw: &BTreeMap<String, Tensor>, stats: &stats::Stats) -> Result<Mapped> {
+fn map(
+    cfg: &LeRobotConfig,
+    raw: &BTreeMap<String, Tensor>,
+    stats: &stats::Stats,
+) -> Result<Mapped> {
     let mut notes = Vec::new();
     let state = cfg.state()?;
     let env = cfg.env_state();
@@ -336,7 +346,10 @@ fn map(cfg: &LeRobotConfig, raw: &BTreeMap<String, Tensor>, stats: &stats::Stats
         stats.input_affine(cfg, &state.key, FeatureType::State, s_dim)?,
     );
     if let Some(e) = env {
-        norm.insert(ENV_STATE, stats.input_affine(cfg, &e.key, FeatureType::Env, e_dim)?);
+        norm.insert(
+            ENV_STATE,
+            stats.input_affine(cfg, &e.key, FeatureType::Env, e_dim)?,
+        );
     }
     for (c, name) in cams.iter().zip(&names) {
         norm.insert(

@@ -68,8 +68,7 @@ fn read_json(path: &Path) -> Result<Json> {
         path: path.into(),
         source: e,
     })?;
-    serde_json::from_str(&text)
-        .map_err(|e| Error::checkpoint(path, format!("not valid JSON: {e}")))
+    serde_json::from_str(&text).map_err(|e| Error::checkpoint(path, format!("not valid JSON: {e}")))
 }
 
 /// The step of a processor pipeline whose `registry_name` is `name`: (its config, its state
@@ -135,10 +134,7 @@ fn step_set(cfg: &Json, state: &Path) -> Result<StatSet> {
                 let mode = v.as_str().and_then(NormMode::parse).ok_or_else(|| {
                     Error::checkpoint(
                         state,
-                        format!(
-                            "norm_map.{k} is {v}; supported: {}",
-                            NormMode::NAMES
-                        ),
+                        format!("norm_map.{k} is {v}; supported: {}", NormMode::NAMES),
                     )
                 })?;
                 out.insert(kind, mode);
@@ -242,7 +238,10 @@ impl Stats {
         dim: usize,
     ) -> Result<Affine> {
         let set = &self.inputs;
-        let skip = set.only.as_ref().is_some_and(|o| !o.iter().any(|k| k == key));
+        let skip = set
+            .only
+            .as_ref()
+            .is_some_and(|o| !o.iter().any(|k| k == key));
         let mode = if skip {
             NormMode::Identity
         } else {
@@ -367,9 +366,8 @@ impl Stats {
                 }
             }
         };
-        let f32v = |v: Vec<f64>| -> Result<Tensor> {
-            Ok(Tensor::new(v, &dev)?.to_dtype(DType::F32)?)
-        };
+        let f32v =
+            |v: Vec<f64>| -> Result<Tensor> { Ok(Tensor::new(v, &dev)?.to_dtype(DType::F32)?) };
         Ok(Affine {
             scale: f32v(scale)?,
             offset: f32v(offset)?,
@@ -398,7 +396,7 @@ fn from_denominators(
     gain: f64,
     key: &str,
 ) -> Result<(Vec<f64>, Vec<f64>)> {
-    if let Some(v) = d.iter().find(|v| !(v.abs() > 0.0) || !v.is_finite()) {
+    if let Some(v) = d.iter().find(|v| v.abs() == 0.0 || !v.is_finite()) {
         return Err(Error::config(format!(
             "`{key}`: a normalization denominator is {v} (a zero standard deviation or range \
              with eps 0)"

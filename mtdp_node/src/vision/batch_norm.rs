@@ -36,7 +36,10 @@ impl BatchNorm {
             get("running_mean")?,
             get("running_var")?,
         );
-        if let Some(v) = var.iter().find(|v| !(**v >= 0.0) || !v.is_finite()) {
+        if let Some(v) = var
+            .iter()
+            .find(|v| v.is_nan() || **v < 0.0 || v.is_infinite())
+        {
             return Err(Error::config(format!(
                 "BatchNorm `{}`: running_var holds {v}; variances must be finite and >= 0",
                 vb.prefix()

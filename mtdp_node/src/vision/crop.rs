@@ -55,9 +55,9 @@ impl CenterRounding {
         match self {
             CenterRounding::Floor => m / 2,
             // m / 2 is a tie exactly when m is odd: round to the even neighbour.
-            CenterRounding::HalfEven if m % 2 == 1 => {
+            CenterRounding::HalfEven if !m.is_multiple_of(2) => {
                 let down = m / 2;
-                if down % 2 == 0 {
+                if down.is_multiple_of(2) {
                     down
                 } else {
                     down + 1
@@ -100,7 +100,12 @@ pub fn center_crop(x: &Tensor, h: usize, w: usize) -> Result<Tensor> {
 }
 
 /// Center crop (N, C, H, W) -> (N, C, h, w) with the given rounding of odd margins.
-pub fn center_crop_with(x: &Tensor, h: usize, w: usize, rounding: CenterRounding) -> Result<Tensor> {
+pub fn center_crop_with(
+    x: &Tensor,
+    h: usize,
+    w: usize,
+    rounding: CenterRounding,
+) -> Result<Tensor> {
     let (_, _, h_in, w_in) = dims(x, "center_crop")?;
     check_fits(h_in, w_in, h, w, "center_crop")?;
     if (h, w) == (h_in, w_in) {
@@ -238,8 +243,16 @@ mod tests {
         // int(round(m / 2)) in Python for margins 0..12
         let python = [0, 0, 1, 2, 2, 2, 3, 4, 4, 4, 5, 6, 6];
         for (m, want) in python.iter().enumerate() {
-            assert_eq!(CenterRounding::HalfEven.offset(10 + m, 10), *want, "margin {m}");
-            assert_eq!(CenterRounding::Floor.offset(10 + m, 10), m / 2, "margin {m}");
+            assert_eq!(
+                CenterRounding::HalfEven.offset(10 + m, 10),
+                *want,
+                "margin {m}"
+            );
+            assert_eq!(
+                CenterRounding::Floor.offset(10 + m, 10),
+                m / 2,
+                "margin {m}"
+            );
         }
     }
 

@@ -141,7 +141,11 @@ impl ObsEncoder {
             nets,
             camera_dim,
             low_dim: spec.low_dim_total(),
-            image_norm: spec.vision.as_ref().map(|v| v.image_norm).unwrap_or_default(),
+            image_norm: spec
+                .vision
+                .as_ref()
+                .map(|v| v.image_norm)
+                .unwrap_or_default(),
             image_affines: vec![None; spec.cameras.len()],
         })
     }
@@ -154,9 +158,10 @@ impl ObsEncoder {
     /// Sets camera `idx`'s per-channel map `x * scale + offset` (3 values each), used with
     /// [`ImageNorm::Normalizer`].
     pub fn set_image_affine(&mut self, idx: usize, scale: &Tensor, offset: &Tensor) -> Result<()> {
-        let cam = self.cameras.get(idx).ok_or_else(|| {
-            Error::config(format!("camera index {idx} out of range"))
-        })?;
+        let cam = self
+            .cameras
+            .get(idx)
+            .ok_or_else(|| Error::config(format!("camera index {idx} out of range")))?;
         if scale.dims() != [3] || offset.dims() != [3] {
             return Err(Error::config(format!(
                 "camera `{}`: the image normalizer needs 3 values per channel map, got scale \
@@ -166,7 +171,8 @@ impl ObsEncoder {
                 offset.dims()
             )));
         }
-        self.image_affines[idx] = Some((scale.reshape((1, 3, 1, 1))?, offset.reshape((1, 3, 1, 1))?));
+        self.image_affines[idx] =
+            Some((scale.reshape((1, 3, 1, 1))?, offset.reshape((1, 3, 1, 1))?));
         Ok(())
     }
     /// The cameras, in input order.

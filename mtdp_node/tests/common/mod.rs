@@ -89,7 +89,8 @@ static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::ne
 pub fn unpacked_fixture_file(name: &str) -> PathBuf {
     let src = fixture(&format!("{name}.zst"));
     let input = std::fs::File::open(&src).unwrap_or_else(|e| panic!("{}: {e}", src.display()));
-    let bytes = zstd::stream::decode_all(input).unwrap_or_else(|e| panic!("{}: {e}", src.display()));
+    let bytes =
+        zstd::stream::decode_all(input).unwrap_or_else(|e| panic!("{}: {e}", src.display()));
     let dst = std::env::temp_dir().join(format!(
         "mtdp_fixture_{}_{}_{name}",
         std::process::id(),
