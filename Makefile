@@ -44,7 +44,7 @@ lint: venv
 	@# the libraries take options from their callers: only the binaries read the environment
 	@! grep -rnE 'env::(var|var_os|vars|set_var)\b' mtdp_node/src msg_bridge/src --include=*.rs \
 	  | grep -v '^mtdp_node/src/bin/' || { echo 'lint: a library reads the environment (above)'; exit 1; }
-	$(PY) -m ruff check sim_bridge_py tests benches
+	$(PY) -m ruff check sim_bridge_py tests benches scripts mtdp_node/tests/py
 	cd sim_bridge_py && $(PY) -m mypy src
 
 test-rust: venv
@@ -56,7 +56,7 @@ test-rust: venv
 # so `make test` needs no separate release build
 test-python: venv
 	cargo build --locked --bins
-	MTDP_NODE_BIN=$(CURDIR)/target/debug/mtdp_node $(PY) -m pytest -q sim_bridge_py/tests tests
+	MTDP_NODE_BIN=$(CURDIR)/target/debug/mtdp_node MTDP_BIN=$(CURDIR)/target/debug/mtdp $(PY) -m pytest -q sim_bridge_py/tests tests
 
 test: lint test-rust test-python
 

@@ -6,6 +6,8 @@
 //!   frames) stay `u8`; everything else is held as `f32`.
 //! - [`replay_zarr`]: diffusion_policy's replay-buffer zarr (`data/<key>`, `meta/episode_ends`).
 //! - [`robomimic_hdf5`]: robomimic HDF5 (`data/demo_N/obs/<key>`, `data/demo_N/actions`).
+//! - [`frames`]: camera streams as published: `uint8`, or floats holding 0..255 (diffusion_policy's
+//!   own PushT zarr) converted to `uint8` in bounded pieces; [`ReadOptions`] names the camera keys.
 //! - [`view`]: which dataset arrays become which policy inputs (PushT lowdim / image layouts,
 //!   or the keys of an [`ObsSpec`]).
 //! - [`sequence`]: windows of `horizon` steps with edge padding, the train / validation split by
@@ -18,6 +20,7 @@
 //! [`DatasetConfig`] ties them together for the trainer: [`DatasetConfig::load`] reads the file,
 //! applies the layout and returns the train and validation [`sequence::SequenceDataset`]s.
 
+pub mod frames;
 pub mod numpy_rng;
 pub mod replay_zarr;
 pub mod robomimic_hdf5;
@@ -318,6 +321,41 @@ pub(crate) fn check_finite(
     Ok(())
 }
 
+/// How the readers load the keys asked for.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ReadOptions {
+    /// The keys that are camera streams `(steps, height, width, 3)`: `uint8` frames, or float
+    /// frames holding 0..255, which are converted to `uint8` (see [`frames`]). Other keys keep
+    /// `uint8` as bytes and read every other numeric type as `f32`.
+    pub cameras: Vec<String>,
+    /// At most this many bytes of float frames are decoded at once (but at least one storage
+    /// chunk of time steps); default [`frames::DEFAULT_PIECE_BYTES`] (64 MiB).
+    pub piece_bytes: usize,
+}
+
+impl Default for ReadOptions {
+    fn default() -> Self {
+        Self {
+            cameras: Vec::new(),
+            piece_bytes: frames::DEFAULT_PIECE_BYTES,
+        }
+    }
+}
+
+impl ReadOptions {
+    /// The options with `cameras` as the camera keys.
+    pub fn with_cameras<S: AsRef<str>>(cameras: &[S]) -> Self {
+        Self {
+            cameras: cameras.iter().map(|c| c.as_ref().to_string()).collect(),
+            ..Self::default()
+        }
+    }
+
+    pub(crate) fn is_camera(&self, key: &str) -> bool {
+        self.cameras.iter().any(|c| c == key)
+    }
+}
+
 /// The file formats the readers understand.
 #[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq)]
 #[serde(rename_all = "snake_case")]
@@ -388,7 +426,8 @@ pub struct LoadedDataset {
 
 impl DatasetConfig {
     /// Reads the file, applies the layout checked against `obs`, splits by episode and builds the
-    /// train / validation sequence datasets.
+    /// train / validation sequence datasets. The arrays that become the spec's cameras are read as
+    /// camera streams (`uint8`, or float frames 0..255 converted to `uint8`).
     pub fn load(&self, obs: &ObsSpec, seq: &SequenceConfig) -> Result<LoadedDataset> {
         let view = View::new(&self.layout, obs, self.action_key.as_deref())?;
         let format = match self.format {
@@ -396,9 +435,10 @@ impl DatasetConfig {
             None => Format::infer(&self.path)?,
         };
         let keys = view.source_keys();
+        let opts = ReadOptions::with_cameras(&view.camera_source_keys(obs));
         let raw = match format {
-            Format::ReplayZarr => replay_zarr::read(&self.path, &keys)?,
-            Format::RobomimicHdf5 => robomimic_hdf5::read(&self.path, &keys)?.buffer,
+            Format::ReplayZarr => replay_zarr::read_with(&self.path, &keys, &opts)?,
+            Format::RobomimicHdf5 => robomimic_hdf5::read_with(&self.path, &keys, &opts)?.buffer,
         };
         let buffer = Arc::new(view.apply(&raw)?);
         view.check_against(&buffer, obs)?;

@@ -5,6 +5,11 @@
 //! `meta/episode_ends`, the cumulative end of each episode. PushT has `data/img` (N, 96, 96, 3)
 //! uint8, `data/state` (N, 5), `data/keypoint` (N, 9, 2), `data/action` (N, 2).
 //!
+//! diffusion_policy's own published PushT zarr (`pusht_cchi_v7_replay.zarr`) stores `data/img` as
+//! `float32` holding 0..255 (and `data/n_contacts` besides): [`read_with`] reads the camera keys
+//! of its [`ReadOptions`] as `uint8` frames whether they are stored as `uint8` or as floats
+//! (converted in pieces of whole chunks, see [`super::frames`]).
+//!
 //! [`read`] loads the keys asked for, `uint8` as bytes and every other numeric type as `f32`, and
 //! validates: a missing key, `episode_ends` not strictly increasing or not ending at the arrays'
 //! length, arrays of different lengths, and non-finite values, each error naming the file and
@@ -15,18 +20,27 @@ use std::path::Path;
 use std::sync::Arc;
 
 use zarrs::array::data_type as zdt;
-use zarrs::array::Array as ZArray;
+use zarrs::array::{Array as ZArray, ArraySubset};
 use zarrs::filesystem::FilesystemStore;
 
-use super::{check_finite, Array, ReplayBuffer};
+use super::frames::{self, FloatFrames, FloatSample};
+use super::{check_finite, Array, ReadOptions, ReplayBuffer};
 use crate::{Error, Result};
 
 const EPISODE_ENDS: &str = "meta/episode_ends";
 
 type Store = ZArray<FilesystemStore>;
 
-/// Reads `data/<key>` for each of `keys` and `meta/episode_ends` from the zarr at `path`.
+/// Reads `data/<key>` for each of `keys` and `meta/episode_ends` from the zarr at `path`, with no
+/// key taken as a camera (`uint8` arrays stay bytes, float ones `f32`).
 pub fn read(path: &Path, keys: &[&str]) -> Result<ReplayBuffer> {
+    read_with(path, keys, &ReadOptions::default())
+}
+
+/// [`read`], the keys in `opts.cameras` read as camera frames: `uint8`, or float 0..255
+/// converted to `uint8` (values outside [0, 255], non-finite ones and [0, 1]-scaled arrays are
+/// refused, naming the key, the value and its index).
+pub fn read_with(path: &Path, keys: &[&str], opts: &ReadOptions) -> Result<ReplayBuffer> {
     let fail = |m: String| Error::dataset(path, m);
     if !path.is_dir() {
         return Err(fail(
@@ -63,7 +77,11 @@ pub fn read(path: &Path, keys: &[&str]) -> Result<ReplayBuffer> {
     for &key in keys {
         let name = format!("data/{key}");
         let arr = open(&name)?;
-        let a = read_array(&arr, path, &name)?;
+        let a = if opts.is_camera(key) {
+            read_camera(&arr, path, &name, opts.piece_bytes)?
+        } else {
+            read_array(&arr, path, &name)?
+        };
         if let Some(v) = a.as_f32() {
             check_finite(path, &name, v, a.row_len(), 0)?;
         }
@@ -179,4 +197,69 @@ fn read_array(arr: &Store, path: &Path, name: &str) -> Result<Array> {
     }
     let v = read_f64(arr, path, name)?.ok_or_else(|| unsupported(arr, path, name))?;
     Array::from_f32(shape, v.into_iter().map(|x| x as f32).collect())
+}
+
+/// A camera stream: `uint8` frames as they are, float frames converted piece by piece.
+fn read_camera(arr: &Store, path: &Path, name: &str, piece_bytes: usize) -> Result<Array> {
+    let shape = shape_usize(arr);
+    let dt = arr.data_type();
+    if shape.len() == 4 {
+        if dt.is::<zdt::UInt8DataType>() {
+            return Array::from_u8(shape, retrieve::<u8>(arr, path, name)?);
+        }
+        if dt.is::<zdt::Float32DataType>() {
+            return float_frames::<f32>(arr, path, name, shape, piece_bytes);
+        }
+        if dt.is::<zdt::Float64DataType>() {
+            return float_frames::<f64>(arr, path, name, shape, piece_bytes);
+        }
+    }
+    Err(frames::unsupported_camera(
+        path,
+        name,
+        &shape,
+        &dt.to_string(),
+    ))
+}
+
+/// Float frames read in pieces of whole chunks of time steps (at most `piece_bytes` of floats
+/// unless one chunk is larger) and converted to `uint8`.
+fn float_frames<T: FloatSample + zarrs::array::ElementOwned>(
+    arr: &Store,
+    path: &Path,
+    name: &str,
+    shape: Vec<usize>,
+    piece_bytes: usize,
+) -> Result<Array> {
+    let n = shape[0];
+    let row: usize = shape[1..].iter().product();
+    // the chunk grid's steps per chunk (regular grids: every chunk but the last)
+    let align = if n == 0 {
+        1
+    } else {
+        arr.chunk_shape(&vec![0; shape.len()])
+            .ok()
+            .and_then(|c| c.first().map(|d| d.get() as usize))
+            .unwrap_or(1)
+    };
+    let step = frames::piece_rows(row, std::mem::size_of::<T>(), align, piece_bytes);
+    let mut conv = FloatFrames::<T>::new(path, name, shape.clone());
+    let mut t = 0;
+    while t < n {
+        let end = (t + step).min(n);
+        let ranges: Vec<std::ops::Range<u64>> = std::iter::once(t as u64..end as u64)
+            .chain(shape[1..].iter().map(|&d| 0..d as u64))
+            .collect();
+        let piece = arr
+            .retrieve_array_subset::<Vec<T>>(&ArraySubset::new_with_ranges(&ranges))
+            .map_err(|e| {
+                Error::dataset(
+                    path,
+                    format!("cannot read steps {t}..{end} of array `{name}`: {e}"),
+                )
+            })?;
+        conv.push(&piece)?;
+        t = end;
+    }
+    conv.finish()
 }

@@ -10,6 +10,14 @@
 //! `data/demo_N/actions`; any other key reads `data/demo_N/obs/<key>` (or, failing that, a
 //! dataset of that name directly in the demo, e.g. `rewards`). `uint8` stays bytes; every other
 //! numeric type becomes `f32`. Errors name the file and the full key (`data/demo_3/actions`).
+//!
+//! robomimic's released files (`image.hdf5` of v0.1 / v1.4.1) are read as they are: cameras
+//! `obs/<camera>_image` uint8 `(T, H, W, 3)` beside `obs/object` and the proprioception,
+//! `mask/<filter>` demo names as fixed-length byte strings (`|S8`, what `np.array(names,
+//! dtype="S")` stores) or as variable-length strings (ASCII or UTF-8), and `env_args` as a
+//! variable- or fixed-length string of any length. [`read_with`] reads the camera keys of its
+//! [`ReadOptions`] as `uint8` frames, converting float frames holding 0..255 (see
+//! [`super::frames`]).
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -19,8 +27,9 @@ use hdf5::types::{
     FixedAscii, FixedUnicode, FloatSize, IntSize, TypeDescriptor, VarLenAscii, VarLenUnicode,
 };
 
+use super::frames::{self, FloatFrames, FloatSample};
 use super::view::ACTION;
-use super::{check_episode_ends, check_finite, Array, Elements, ReplayBuffer};
+use super::{check_episode_ends, check_finite, Array, Elements, ReadOptions, ReplayBuffer};
 use crate::{Error, Result};
 
 /// A robomimic file, read.
@@ -60,6 +69,21 @@ impl Robomimic {
         }
         Ok(mask)
     }
+
+    /// `env_args` parsed as JSON (`None` when the file has none); the error names the attribute.
+    pub fn env_meta(&self) -> Result<Option<serde_json::Value>> {
+        self.env_args
+            .as_deref()
+            .map(|s| {
+                serde_json::from_str(s).map_err(|e| {
+                    Error::dataset(
+                        self.buffer.source(),
+                        format!("`data.attrs[\"env_args\"]` is not JSON: {e}"),
+                    )
+                })
+            })
+            .transpose()
+    }
 }
 
 fn h5err(path: &Path, what: &str, e: hdf5::Error) -> Error {
@@ -84,8 +108,16 @@ fn demo_names(path: &Path, data: &hdf5::Group) -> Result<Vec<String>> {
     Ok(demos.into_iter().map(|(_, n)| n).collect())
 }
 
-/// Reads `action` (`data/demo_N/actions`) and each other key of `keys` from every demo.
+/// Reads `action` (`data/demo_N/actions`) and each other key of `keys` from every demo, with no
+/// key taken as a camera (`uint8` datasets stay bytes, float ones `f32`).
 pub fn read(path: &Path, keys: &[&str]) -> Result<Robomimic> {
+    read_with(path, keys, &ReadOptions::default())
+}
+
+/// [`read`], the keys in `opts.cameras` read as camera frames: `uint8`, or float 0..255
+/// converted to `uint8` (values outside [0, 255], non-finite ones and [0, 1]-scaled datasets are
+/// refused, naming the dataset, the value and its index).
+pub fn read_with(path: &Path, keys: &[&str], opts: &ReadOptions) -> Result<Robomimic> {
     let file = hdf5::File::open(path).map_err(|e| h5err(path, "cannot open as HDF5", e))?;
     let data = file
         .group("data")
@@ -123,7 +155,11 @@ pub fn read(path: &Path, keys: &[&str]) -> Result<Robomimic> {
             let ds = g
                 .dataset(name.strip_prefix(&format!("data/{demo}/")).unwrap_or(&name))
                 .map_err(|_| missing(path, &g, demo, key, &name))?;
-            let (shape, el) = read_dataset(&ds, path, &name)?;
+            let (shape, el) = if opts.is_camera(key) {
+                read_camera(&ds, path, &name, opts.piece_bytes)?
+            } else {
+                read_dataset(&ds, path, &name)?
+            };
             if let Elements::F32(v) = &el {
                 check_finite(path, &name, v, shape[1..].iter().product(), 0)?;
             }
@@ -280,32 +316,156 @@ fn read_dataset(ds: &hdf5::Dataset, path: &Path, name: &str) -> Result<(Vec<usiz
     Ok((shape, el))
 }
 
-/// Strings of a dataset or attribute: fixed-length or variable-length, ASCII or UTF-8.
+/// A camera dataset of one demo: `uint8` frames as they are, float frames converted piece by
+/// piece (whole storage chunks of steps, at most `piece_bytes` of floats unless one chunk is
+/// larger).
+fn read_camera(
+    ds: &hdf5::Dataset,
+    path: &Path,
+    name: &str,
+    piece_bytes: usize,
+) -> Result<(Vec<usize>, Elements)> {
+    let shape = ds.shape();
+    let td = ds
+        .dtype()
+        .and_then(|t| t.to_descriptor())
+        .map_err(|e| h5err(path, &format!("cannot read the type of `{name}`"), e))?;
+    if shape.len() == 4 {
+        let a = match td {
+            TypeDescriptor::Unsigned(IntSize::U1) => {
+                let v = ds
+                    .read_raw::<u8>()
+                    .map_err(|e| h5err(path, &format!("cannot read `{name}`"), e))?;
+                return Ok((shape, Elements::U8(v)));
+            }
+            TypeDescriptor::Float(FloatSize::U4) => {
+                float_frames::<f32>(ds, path, name, shape, piece_bytes)?
+            }
+            TypeDescriptor::Float(FloatSize::U8) => {
+                float_frames::<f64>(ds, path, name, shape, piece_bytes)?
+            }
+            other => {
+                return Err(frames::unsupported_camera(
+                    path,
+                    name,
+                    &shape,
+                    &other.to_string(),
+                ))
+            }
+        };
+        let Array { shape, data } = a;
+        return Ok((shape, data));
+    }
+    Err(frames::unsupported_camera(
+        path,
+        name,
+        &shape,
+        &td.to_string(),
+    ))
+}
+
+fn float_frames<T: FloatSample + hdf5::H5Type>(
+    ds: &hdf5::Dataset,
+    path: &Path,
+    name: &str,
+    shape: Vec<usize>,
+    piece_bytes: usize,
+) -> Result<Array> {
+    let n = shape[0];
+    let row: usize = shape[1..].iter().product();
+    let align = ds.chunk().and_then(|c| c.first().copied()).unwrap_or(1);
+    let step = frames::piece_rows(row, std::mem::size_of::<T>(), align, piece_bytes);
+    let mut conv = FloatFrames::<T>::new(path, name, shape);
+    let mut t = 0;
+    while t < n {
+        let end = (t + step).min(n);
+        let piece = read_steps::<T>(ds, t..end).map_err(|e| {
+            h5err(
+                path,
+                &format!("cannot read steps {t}..{end} of `{name}`"),
+                e,
+            )
+        })?;
+        conv.push(&piece)?;
+        t = end;
+    }
+    conv.finish()
+}
+
+/// Steps `rows` of a 4-D dataset, row-major.
+fn read_steps<T: hdf5::H5Type + Copy>(
+    ds: &hdf5::Dataset,
+    rows: std::ops::Range<usize>,
+) -> hdf5::Result<Vec<T>> {
+    // `hdf5` returns slices as `ndarray` arrays, a crate this one does not name: `same` gives
+    // the slice the array type of `read_dyn` (n-dimensional), whose iterator is row-major.
+    fn same<A>(_: fn(&hdf5::Container) -> hdf5::Result<A>, a: hdf5::Result<A>) -> hdf5::Result<A> {
+        a
+    }
+    let a = same(
+        hdf5::Container::read_dyn::<T>,
+        ds.read_slice((rows, .., .., ..)),
+    )?;
+    Ok(a.iter().copied().collect())
+}
+
+/// Fixed-length strings of `c`, read through a buffer of `N` bytes per string (`N` at least the
+/// file's length); bytes that are not UTF-8 are replaced.
+fn fixed_strings<const N: usize>(c: &hdf5::Container, unicode: bool) -> hdf5::Result<Vec<String>> {
+    let lossy = |b: &[u8]| {
+        String::from_utf8_lossy(b)
+            .trim_end_matches('\0')
+            .to_string()
+    };
+    Ok(if unicode {
+        c.read_raw::<FixedUnicode<N>>()?
+            .iter()
+            .map(|s| lossy(s.as_bytes()))
+            .collect()
+    } else {
+        c.read_raw::<FixedAscii<N>>()?
+            .iter()
+            .map(|s| lossy(s.as_bytes()))
+            .collect()
+    })
+}
+
+/// The longest fixed-length string read (64 KiB).
+const MAX_FIXED_STRING: usize = 1 << 16;
+
+/// Strings of a dataset or attribute: fixed-length (any length up to 64 KiB; `|S8` demo names, a
+/// long `env_args`) or variable-length, ASCII or UTF-8.
 fn read_strings(c: &hdf5::Container, path: &Path, name: &str) -> Result<Vec<String>> {
     let td = c
         .dtype()
         .and_then(|t| t.to_descriptor())
         .map_err(|e| h5err(path, &format!("cannot read the type of `{name}`"), e))?;
     let rd = |e| h5err(path, &format!("cannot read `{name}`"), e);
-    let trim = |s: &str| s.trim_end_matches('\0').to_string();
     Ok(match td {
-        TypeDescriptor::FixedAscii(n) if n <= 1024 => c
-            .read_raw::<FixedAscii<1024>>()
+        TypeDescriptor::FixedAscii(n) | TypeDescriptor::FixedUnicode(n) => {
+            let unicode = matches!(td, TypeDescriptor::FixedUnicode(_));
+            match n {
+                0..=16 => fixed_strings::<16>(c, unicode),
+                17..=256 => fixed_strings::<256>(c, unicode),
+                257..=4096 => fixed_strings::<4096>(c, unicode),
+                4097..=MAX_FIXED_STRING => fixed_strings::<MAX_FIXED_STRING>(c, unicode),
+                _ => {
+                    return Err(Error::dataset(
+                        path,
+                        format!(
+                            "`{name}` holds fixed-length strings of {n} bytes; at most \
+                             {MAX_FIXED_STRING} are read"
+                        ),
+                    ))
+                }
+            }
             .map_err(rd)?
-            .iter()
-            .map(|s| trim(s.as_str()))
-            .collect(),
-        TypeDescriptor::FixedUnicode(n) if n <= 1024 => c
-            .read_raw::<FixedUnicode<1024>>()
-            .map_err(rd)?
-            .iter()
-            .map(|s| trim(s.as_str()))
-            .collect(),
+        }
         TypeDescriptor::VarLenAscii => c
             .read_raw::<VarLenAscii>()
             .map_err(rd)?
             .iter()
-            .map(|s| s.as_str().to_string())
+            .map(|s| String::from_utf8_lossy(s.as_bytes()).into_owned())
             .collect(),
         TypeDescriptor::VarLenUnicode => c
             .read_raw::<VarLenUnicode>()

@@ -169,6 +169,23 @@ impl View {
         &self.fields
     }
 
+    /// The dataset arrays that become the cameras of `obs` (a camera's field is one whole array),
+    /// in the spec's camera order: the readers load these as camera streams.
+    pub fn camera_source_keys(&self, obs: &ObsSpec) -> Vec<&str> {
+        let mut out: Vec<&str> = Vec::new();
+        for c in &obs.cameras {
+            let Some(f) = self.fields.iter().find(|f| f.name == c.name) else {
+                continue;
+            };
+            if let [Part { key, cols: None }] = f.parts.as_slice() {
+                if !out.contains(&key.as_str()) {
+                    out.push(key);
+                }
+            }
+        }
+        out
+    }
+
     /// The dataset arrays the view reads (each once, in first-use order).
     pub fn source_keys(&self) -> Vec<&str> {
         let mut out: Vec<&str> = Vec::new();
@@ -233,8 +250,8 @@ impl View {
     }
 
     /// Checks the view's buffer against the observation spec: every camera is a `uint8`
-    /// `(T, H, W, 3)` stream of the spec's size, every low-dim key has the spec's width, and the
-    /// action exists. Errors name the file and the key.
+    /// `(T, H, W, 3)` stream of the spec's size (the readers convert float frames), every low-dim
+    /// key has the spec's width, and the action exists. Errors name the file and the key.
     pub fn check_against(&self, buf: &ReplayBuffer, obs: &ObsSpec) -> Result<()> {
         let fail = |m: String| Err(Error::dataset(buf.source(), m));
         let have = || buf.keys().collect::<Vec<_>>().join(", ");
@@ -250,10 +267,11 @@ impl View {
             let s = a.shape();
             if !a.is_image() || s[3] != 3 {
                 return fail(format!(
-                    "camera `{}` must be uint8 frames (T, H, W, 3), found shape {s:?}{}",
+                    "camera `{}` must be frames (T, H, W, 3) of one whole dataset array (uint8, \
+                     or float 0..255), found shape {s:?}{}",
                     c.name,
                     if a.as_f32().is_some() {
-                        " of floats"
+                        " of floats (a camera cannot be sliced or concatenated)"
                     } else {
                         ""
                     }
