@@ -264,8 +264,9 @@ mod tests {
                 .unwrap()
                 .to_vec2::<f64>()
                 .unwrap();
+            // the matrix is built in f64 and stored as f32
             for row in &m {
-                assert!((row.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+                assert!((row.iter().sum::<f64>() - 1.0).abs() < 1e-6);
                 assert!(row.iter().all(|w| *w >= 0.0));
             }
             if n_out > n_in {
@@ -275,7 +276,7 @@ mod tests {
                     .unwrap();
                 for (a, b) in m.iter().zip(&plain) {
                     for (x, y) in a.iter().zip(b) {
-                        assert!((x - y).abs() < 1e-12);
+                        assert!((x - y).abs() < 1e-6);
                     }
                 }
             }
