@@ -55,6 +55,10 @@ enum Cmd {
         input: PathBuf,
         #[arg(short, long)]
         output: PathBuf,
+        /// Antialias DiffusionUnetImagePolicy's `resize_shape` resize (torchvision >= 0.17; the
+        /// default, off, is what diffusion_policy's pinned torchvision 0.13 did).
+        #[arg(long)]
+        resize_antialias: bool,
     },
     /// Convert a LeRobot DiffusionPolicy folder (config.json, model.safetensors, processor
     /// files) into our checkpoint.
@@ -233,8 +237,13 @@ fn run(cli: Cli) -> Result<()> {
             seed,
             output,
         } => init(&model, &preset, seed, &output),
-        Cmd::ImportDp { input, output } => {
-            mtdp::import_dp::convert(&input, &output)?;
+        Cmd::ImportDp {
+            input,
+            output,
+            resize_antialias,
+        } => {
+            let opts = mtdp::import_dp::ImportOptions { resize_antialias };
+            mtdp::import_dp::convert_with(&input, &output, &opts)?;
             println!("wrote {}", output.display());
             Ok(())
         }
@@ -408,7 +417,9 @@ fn info(path: &std::path::Path, json: bool) -> Result<()> {
         } else if meta.contains_key("mtdp.dp.cfg") {
             format!(
                 "a diffusion_policy checkpoint, {} weights",
-                meta.get("mtdp.state_dict").map(String::as_str).unwrap_or("?")
+                meta.get("mtdp.state_dict")
+                    .map(String::as_str)
+                    .unwrap_or("?")
             )
         } else {
             "imported".to_string()
@@ -434,7 +445,10 @@ fn info(path: &std::path::Path, json: bool) -> Result<()> {
         cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps, cfg.action_dim
     );
     for c in &cfg.obs.cameras {
-        let mut line = format!("camera {}: expects 3x{}x{} in [0, 1]", c.name, c.height, c.width);
+        let mut line = format!(
+            "camera {}: expects 3x{}x{} in [0, 1]",
+            c.name, c.height, c.width
+        );
         if let Some((h, w)) = c.resize {
             line.push_str(&format!(", resized to {h}x{w}"));
         }
@@ -460,7 +474,12 @@ fn info(path: &std::path::Path, json: bool) -> Result<()> {
     // offsets in the low-dim `obs` vector (what `mtdp predict --input` and the proprio topic carry)
     let mut off = 0;
     for l in &cfg.obs.low_dim {
-        println!("low-dim {}: {} values (obs[{off}..{}])", l.name, l.dim, off + l.dim);
+        println!(
+            "low-dim {}: {} values (obs[{off}..{}])",
+            l.name,
+            l.dim,
+            off + l.dim
+        );
         off += l.dim;
     }
     let s = &cfg.sampler;

@@ -3,8 +3,12 @@
 //! Hyperparameters come from `cfg.policy` (`model`, `noise_scheduler`, horizons, dims); where a
 //! key is absent the reference constructor's default applies. Whatever the weight shapes reveal
 //! (embedding width, layer counts, input / condition sizes, FiLM mode) is cross-checked, and a
-//! disagreement is an error naming both numbers. Policies we cannot run faithfully (image
-//! policies, inpainting conditioning, `pred_action_steps_only`) are refused with the reason.
+//! disagreement is an error naming both numbers. Policies we cannot run faithfully (inpainting
+//! conditioning, `pred_action_steps_only`) are refused with the reason.
+//!
+//! [`policy_config`] maps the lowdim policies; the image policies go through
+//! [`super::image`], which shares this module's cfg reading (`Header`, `Section`, the
+//! scheduler) and weight checks (`check_unet`, `check_transformer`, `Checks`).
 
 use std::collections::BTreeMap;
 
@@ -30,13 +34,13 @@ pub struct Mapped {
 }
 
 /// A view of one cfg section with typed getters whose errors name the full key.
-struct Section<'a> {
-    path: String,
-    v: &'a Json,
+pub(crate) struct Section<'a> {
+    pub(crate) path: String,
+    pub(crate) v: &'a Json,
 }
 
 impl<'a> Section<'a> {
-    fn sub(&self, key: &str) -> Result<Section<'a>> {
+    pub(crate) fn sub(&self, key: &str) -> Result<Section<'a>> {
         match self.v.get(key) {
             Some(v @ Json::Object(_)) => Ok(Section {
                 path: format!("{}.{key}", self.path),
@@ -49,10 +53,10 @@ impl<'a> Section<'a> {
             None => Err(Error::config(format!("{}.{key} is missing", self.path))),
         }
     }
-    fn raw(&self, key: &str) -> Option<&'a Json> {
+    pub(crate) fn raw(&self, key: &str) -> Option<&'a Json> {
         self.v.get(key).filter(|v| !v.is_null())
     }
-    fn bad(&self, key: &str, want: &str, found: &Json) -> Error {
+    pub(crate) fn bad(&self, key: &str, want: &str, found: &Json) -> Error {
         let hint = match found {
             Json::String(s) if s.contains("${") => {
                 " (an interpolation with a custom resolver, which the importer cannot evaluate)"
@@ -76,22 +80,22 @@ impl<'a> Section<'a> {
         self.usize_opt(key)?
             .ok_or_else(|| Error::config(format!("{}.{key} is missing", self.path)))
     }
-    fn usize_or(&self, key: &str, d: usize) -> Result<usize> {
+    pub(crate) fn usize_or(&self, key: &str, d: usize) -> Result<usize> {
         Ok(self.usize_opt(key)?.unwrap_or(d))
     }
-    fn f64_or(&self, key: &str, d: f64) -> Result<f64> {
+    pub(crate) fn f64_or(&self, key: &str, d: f64) -> Result<f64> {
         match self.raw(key) {
             None => Ok(d),
             Some(v) => v.as_f64().ok_or_else(|| self.bad(key, "a number", v)),
         }
     }
-    fn bool_or(&self, key: &str, d: bool) -> Result<bool> {
+    pub(crate) fn bool_or(&self, key: &str, d: bool) -> Result<bool> {
         match self.raw(key) {
             None => Ok(d),
             Some(v) => v.as_bool().ok_or_else(|| self.bad(key, "true or false", v)),
         }
     }
-    fn str_opt(&self, key: &str) -> Result<Option<&'a str>> {
+    pub(crate) fn str_opt(&self, key: &str) -> Result<Option<&'a str>> {
         match self.raw(key) {
             None => Ok(None),
             Some(v) => v
@@ -100,7 +104,7 @@ impl<'a> Section<'a> {
                 .ok_or_else(|| self.bad(key, "a string", v)),
         }
     }
-    fn usize_list(&self, key: &str) -> Result<Option<Vec<usize>>> {
+    pub(crate) fn usize_list(&self, key: &str) -> Result<Option<Vec<usize>>> {
         match self.raw(key) {
             None => Ok(None),
             Some(Json::Array(a)) => a
@@ -119,7 +123,7 @@ const SIZE_WANTED: &str = "an integer in 0..=16777216";
 const _: () = assert!(crate::checkpoint::limits::MAX_INT == 16_777_216);
 
 /// A size of the cfg: a non-negative integer up to [`crate::checkpoint::limits::MAX_INT`].
-fn size_value(v: &Json) -> Option<usize> {
+pub(crate) fn size_value(v: &Json) -> Option<usize> {
     v.as_u64()
         .filter(|u| *u <= crate::checkpoint::limits::MAX_INT)
         .and_then(|u| usize::try_from(u).ok())
@@ -132,7 +136,7 @@ fn dim(shape: &[usize], i: usize) -> usize {
 }
 
 /// The last dotted component of a `_target_` (the class name).
-fn class_name(target: &str) -> &str {
+pub(crate) fn class_name(target: &str) -> &str {
     target.rsplit('.').next().unwrap_or(target)
 }
 
@@ -156,17 +160,21 @@ fn count_indexed(tensors: &BTreeMap<String, Tensor>, prefix: &str) -> usize {
 
 /// Collects "cfg says X, the weights say Y" disagreements.
 #[derive(Default)]
-struct Checks(Vec<String>);
+pub(crate) struct Checks(Vec<String>);
 
 impl Checks {
-    fn eq(&mut self, what: &str, cfg: usize, weights: usize) {
+    pub(crate) fn eq(&mut self, what: &str, cfg: usize, weights: usize) {
         if cfg != weights {
             self.0.push(format!(
                 "{what}: the cfg says {cfg}, the weights say {weights}"
             ));
         }
     }
-    fn finish(self) -> Result<()> {
+    /// Records a disagreement said in words.
+    pub(crate) fn push(&mut self, what: String) {
+        self.0.push(what);
+    }
+    pub(crate) fn finish(self) -> Result<()> {
         if self.0.is_empty() {
             Ok(())
         } else {
@@ -178,31 +186,121 @@ impl Checks {
     }
 }
 
-/// Maps `cfg` (the workspace cfg as JSON) and the kept tensors to our config.
+/// What every diffusion_policy workspace cfg has, read once for the lowdim ([`policy_config`])
+/// and the image ([`super::image`]) mappings: the root and `policy` sections and the policy's
+/// `_target_`; the horizons, scheduler and task are read on request.
+pub(crate) struct Header<'a> {
+    pub(crate) root: Section<'a>,
+    pub(crate) policy: Section<'a>,
+    /// `cfg.policy._target_` (the policy class, fully qualified).
+    pub(crate) policy_target: String,
+}
+
+impl<'a> Header<'a> {
+    pub(crate) fn parse(cfg: &'a Json) -> Result<Self> {
+        let root = Section {
+            path: "cfg".into(),
+            v: cfg,
+        };
+        let policy = root.sub("policy")?;
+        let policy_target = policy
+            .str_opt("_target_")?
+            .ok_or_else(|| Error::config("cfg.policy._target_ is missing"))?
+            .to_string();
+        Ok(Self {
+            root,
+            policy,
+            policy_target,
+        })
+    }
+
+    /// The policy class name (the last component of its `_target_`).
+    pub(crate) fn class(&self) -> &str {
+        class_name(&self.policy_target)
+    }
+
+    /// A policy-level number: the policy section first, then the top level of the cfg.
+    pub(crate) fn num(&self, key: &str) -> Result<usize> {
+        match self.policy.usize_opt(key)? {
+            Some(v) => Ok(v),
+            None => self.root.usize_req(key),
+        }
+    }
+
+    /// A policy-level flag, likewise (DP's configs set `obs_as_cond` etc. at the top and
+    /// interpolate them).
+    pub(crate) fn flag(&self, key: &str, default: bool) -> Result<bool> {
+        match self.policy.raw(key) {
+            Some(_) => self.policy.bool_or(key, default),
+            None => self.root.bool_or(key, default),
+        }
+    }
+
+    /// `(horizon, n_obs_steps, n_action_steps)`.
+    pub(crate) fn horizons(&self) -> Result<(usize, usize, usize)> {
+        Ok((
+            self.num("horizon")?,
+            self.num("n_obs_steps")?,
+            self.num("n_action_steps")?,
+        ))
+    }
+
+    /// `cfg.policy.noise_scheduler`: the schedule, the sampler (with the policy's
+    /// `num_inference_steps` and `eta`) and the scheduler's `_target_`.
+    pub(crate) fn scheduler(&self) -> Result<(ScheduleConfig, SamplerSpec, String)> {
+        let sched = self.policy.sub("noise_scheduler")?;
+        let target = sched
+            .str_opt("_target_")?
+            .ok_or_else(|| Error::config("cfg.policy.noise_scheduler._target_ is missing"))?
+            .to_string();
+        let (schedule, sampler) = scheduler(&sched, &target, &self.policy)?;
+        Ok((schedule, sampler, target))
+    }
+
+    /// `cfg.task_name`, else `cfg.task.name`, else empty.
+    pub(crate) fn task(&self) -> Result<String> {
+        Ok(self
+            .root
+            .str_opt("task_name")?
+            .map(str::to_string)
+            .or_else(|| {
+                self.root
+                    .sub("task")
+                    .ok()
+                    .and_then(|t| t.str_opt("name").ok().flatten().map(str::to_string))
+            })
+            .unwrap_or_default())
+    }
+}
+
+/// Maps `cfg` (the workspace cfg as JSON) and the kept tensors of a lowdim policy to our config.
 pub fn policy_config(cfg: &Json, tensors: &BTreeMap<String, Tensor>) -> Result<Mapped> {
-    let root = Section {
-        path: "cfg".into(),
-        v: cfg,
-    };
-    let policy = root.sub("policy")?;
-    let policy_target = policy
-        .str_opt("_target_")?
-        .ok_or_else(|| Error::config("cfg.policy._target_ is missing"))?
-        .to_string();
-    let pclass = class_name(&policy_target);
+    let header = Header::parse(cfg)?;
+    let policy = &header.policy;
+    let policy_target = header.policy_target.clone();
+    let pclass = header.class();
     match pclass {
         "DiffusionTransformerLowdimPolicy" | "DiffusionUnetLowdimPolicy" => {}
+        c if super::image::is_image_policy(c) => {
+            return Err(Error::config(format!(
+                "`{policy_target}` is an image policy: this mapping takes the lowdim \
+                 DiffusionTransformerLowdimPolicy and DiffusionUnetLowdimPolicy; \
+                 import_dp_checkpoint (`mtdp import-dp`) maps it through import_dp::image"
+            )))
+        }
         c if c.contains("Image") || c.contains("Hybrid") || c.contains("Video") => {
             return Err(Error::config(format!(
-                "`{policy_target}` is an image policy: importing its observation encoder \
-                 (`obs_encoder.*`, robomimic / torchvision ResNet) is not supported yet; only the \
-                 lowdim DiffusionTransformerLowdimPolicy and DiffusionUnetLowdimPolicy are"
+                "`{policy_target}` is an image policy that is not supported (supported image \
+                 policies: {}; lowdim: DiffusionTransformerLowdimPolicy, \
+                 DiffusionUnetLowdimPolicy)",
+                super::image::SUPPORTED.join(", ")
             )))
         }
         _ => {
             return Err(Error::config(format!(
                 "policy `{policy_target}` is not supported (supported: \
-                 DiffusionTransformerLowdimPolicy, DiffusionUnetLowdimPolicy)"
+                 DiffusionTransformerLowdimPolicy, DiffusionUnetLowdimPolicy, {})",
+                super::image::SUPPORTED.join(", ")
             )))
         }
     }
@@ -211,29 +309,9 @@ pub fn policy_config(cfg: &Json, tensors: &BTreeMap<String, Tensor>) -> Result<M
         .str_opt("_target_")?
         .ok_or_else(|| Error::config("cfg.policy.model._target_ is missing"))?
         .to_string();
-    let sched = policy.sub("noise_scheduler")?;
-    let scheduler_target = sched
-        .str_opt("_target_")?
-        .ok_or_else(|| Error::config("cfg.policy.noise_scheduler._target_ is missing"))?
-        .to_string();
-
-    // policy-level numbers: the policy section first, then the top level of the cfg
-    let pnum = |key: &str| -> Result<usize> {
-        match policy.usize_opt(key)? {
-            Some(v) => Ok(v),
-            None => root.usize_req(key),
-        }
-    };
-    // booleans likewise (DP's configs set `obs_as_cond` etc. at the top and interpolate them)
-    let pflag = |key: &str, default: bool| -> Result<bool> {
-        match policy.raw(key) {
-            Some(_) => policy.bool_or(key, default),
-            None => root.bool_or(key, default),
-        }
-    };
-    let horizon = pnum("horizon")?;
-    let n_obs_steps = pnum("n_obs_steps")?;
-    let n_action_steps = pnum("n_action_steps")?;
+    let pnum = |key: &str| header.num(key);
+    let pflag = |key: &str, default: bool| header.flag(key, default);
+    let (horizon, n_obs_steps, n_action_steps) = header.horizons()?;
     let mut notes = vec![];
     let mut action_start = None;
 
@@ -332,16 +410,8 @@ pub fn policy_config(cfg: &Json, tensors: &BTreeMap<String, Tensor>) -> Result<M
     }
     checks.finish()?;
 
-    let (schedule, sampler) = scheduler(&sched, &scheduler_target, &policy)?;
-    let task = root
-        .str_opt("task_name")?
-        .map(str::to_string)
-        .or_else(|| {
-            root.sub("task")
-                .ok()
-                .and_then(|t| t.str_opt("name").ok().flatten().map(str::to_string))
-        })
-        .unwrap_or_default();
+    let (schedule, sampler, scheduler_target) = header.scheduler()?;
+    let task = header.task()?;
     let config = PolicyConfig {
         model: model_cfg,
         schedule,
@@ -410,9 +480,21 @@ fn transformer(
             c.n_obs_steps,
         );
     }
+    check_transformer(&c, "cfg.policy.model", tensors, checks)?;
+    Ok(ModelConfig::DpTransformer(c))
+}
+
+/// Cross-checks a `TransformerForDiffusion` config against its weights (`model.*`); `section`
+/// names where the cfg keeps its fields, for the errors.
+pub(crate) fn check_transformer(
+    c: &dp_transformer::Config,
+    section: &str,
+    tensors: &BTreeMap<String, Tensor>,
+    checks: &mut Checks,
+) -> Result<()> {
     if c.n_head == 0 || !c.n_emb.is_multiple_of(c.n_head) {
         return Err(Error::config(format!(
-            "cfg.policy.model.n_emb ({}) is not divisible by n_head ({})",
+            "{section}.n_emb ({}) is not divisible by n_head ({})",
             c.n_emb, c.n_head
         )));
     }
@@ -460,7 +542,7 @@ fn transformer(
         c.n_cond_layers,
         enc_layers,
     );
-    Ok(ModelConfig::DpTransformer(c))
+    Ok(())
 }
 
 fn unet(
@@ -489,14 +571,26 @@ fn unet(
             "cfg.policy.model.local_cond_dim is set: local conditioning is not supported",
         ));
     }
-    if c.down_dims.is_empty() {
-        return Err(Error::config("cfg.policy.model.down_dims is empty"));
-    }
     checks.eq(
         "policy.model.global_cond_dim vs obs_dim * n_obs_steps",
         obs_dim * n_obs_steps,
         c.global_cond_dim,
     );
+    check_unet(&c, "cfg.policy.model", tensors, checks)?;
+    Ok(ModelConfig::DpUnet(c))
+}
+
+/// Cross-checks a `ConditionalUnet1D` config against its weights (`model.*`); `section` names
+/// where the cfg keeps its fields, for the errors.
+pub(crate) fn check_unet(
+    c: &dp_unet::Config,
+    section: &str,
+    tensors: &BTreeMap<String, Tensor>,
+    checks: &mut Checks,
+) -> Result<()> {
+    if c.down_dims.is_empty() {
+        return Err(Error::config(format!("{section}.down_dims is empty")));
+    }
     let d = c.diffusion_step_embed_dim;
     let w = shape(tensors, "model.diffusion_step_encoder.1.weight")?;
     checks.eq(
@@ -538,7 +632,7 @@ fn unet(
         film,
         dim(w, 0),
     );
-    Ok(ModelConfig::DpUnet(c))
+    Ok(())
 }
 
 fn scheduler(s: &Section, target: &str, policy: &Section) -> Result<(ScheduleConfig, SamplerSpec)> {
