@@ -243,7 +243,10 @@ fn run(cli: Cli) -> Result<()> {
             resize_antialias,
         } => {
             let opts = mtdp::import_dp::ImportOptions { resize_antialias };
-            mtdp::import_dp::convert_with(&input, &output, &opts)?;
+            let meta = mtdp::import_dp::convert_with(&input, &output, &opts)?;
+            if let Some(note) = meta.get("dp.note") {
+                println!("note: {note}");
+            }
             println!("wrote {}", output.display());
             Ok(())
         }
