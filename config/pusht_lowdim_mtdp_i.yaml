@@ -6,7 +6,10 @@
     checkpoint: checkpoints/pusht_lowdim_mtdp.safetensors
     sampler: ddim
     num_inference_steps: 60
-    timestep_spacing: leading
+    # trailing: the schedule-consistent DDIM (starts at t = 99); `leading` is diffusers' default,
+    # the paper's setup, which visits t = 59..0 only: 0.321 against 0.555 over the 50 test
+    # seeds (README, DDIM steps and timestep spacing)
+    timestep_spacing: trailing
     seed: 0
     control_rate_hz: 10.0
     image_topics: []
