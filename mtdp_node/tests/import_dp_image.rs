@@ -11,32 +11,13 @@ mod common;
 
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
 use candle_core::{Device, Tensor};
-use common::{assert_close, fixture, unpacked_fixture_file};
+use common::{assert_close, fixture, run_mtdp as mtdp, succeeded as ok, unpacked_fixture_file};
 use mtdp::config::PolicyConfig;
 use mtdp::policy::{ObsBatch, Policy};
 use mtdp::vision::crop::CenterRounding;
 use mtdp::vision::{ImageNorm, PoolHead, VisionNorm};
-
-fn mtdp(args: &[&std::ffi::OsStr]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_mtdp"))
-        .args(args)
-        .output()
-        .expect("run mtdp")
-}
-
-fn ok(out: &Output, what: &str) -> String {
-    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
-    assert!(
-        out.status.success(),
-        "{what} failed: {}{}",
-        stdout,
-        String::from_utf8_lossy(&out.stderr)
-    );
-    stdout
-}
 
 /// Runs `mtdp import-dp` on `ckpt` (with `extra` flags) and returns the written checkpoint.
 fn import(ckpt: &Path, extra: &[&str]) -> PathBuf {
@@ -512,4 +493,22 @@ fn rewritten_fixture_still_imports() {
     assert!(imported.exists());
     let _ = std::fs::remove_file(&ckpt);
     let _ = std::fs::remove_file(&imported);
+}
+
+/// A `data.pkl` that calls `os.system("touch <marker>")` when unpickled by Python: the
+/// importer records the call instead of making it, and refuses the file in one line.
+#[test]
+fn a_pickle_calling_an_unknown_global_is_refused_and_never_executed() {
+    let ckpt = unpacked_fixture_file("dp_unet_hybrid_image.ckpt");
+    let marker = ckpt.with_extension("executed");
+    let cmd = format!("touch {}", marker.display());
+    edit_pickle(&ckpt, |d| {
+        let mut p = b"\x80\x02cos\nsystem\n".to_vec();
+        p.extend(binunicode(&cmd));
+        p.extend_from_slice(b"\x85R.");
+        *d = p;
+    });
+    refused(&ckpt, &["not a dict"]);
+    assert!(!marker.exists(), "the pickled call ran");
+    let _ = std::fs::remove_file(&ckpt);
 }
