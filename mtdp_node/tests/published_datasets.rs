@@ -8,7 +8,6 @@
 //! tests fail, saying so, when neither has `zarr<3`, `h5py` and `numpy`.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::sync::OnceLock;
 
 use mtdp::config::{CameraSpec, LowDimSpec, ObsSpec};
@@ -20,65 +19,20 @@ use mtdp::normalizer::NormMode;
 const ENDS: [usize; 3] = [5, 8, 15];
 const SIZE: usize = 16;
 
-fn python() -> PathBuf {
-    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let py = std::env::var_os("MTDP_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| repo.join(".venv/bin/python"));
-    let ok = Command::new(&py)
-        .args([
-            "-c",
-            "import zarr, h5py, numpy, numcodecs; assert int(zarr.__version__.split('.')[0]) < 3",
-        ])
-        .output()
-        .map(|o| o.status.success())
-        .unwrap_or(false);
-    assert!(
-        ok,
-        "no Python with zarr<3, h5py and numpy at {} : run `make setup` (creates .venv) or set \
-         MTDP_PYTHON to such an interpreter",
-        py.display()
-    );
-    py
-}
+mod py_files;
+
+use py_files::{assert_names, err_text};
 
 /// The files, written once per test run.
 fn files() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
-        let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("published_dataset_files");
-        let script =
-            Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/py/make_published_datasets.py");
-        let out = Command::new(python())
-            .arg(&script)
-            .arg(&dir)
-            .output()
-            .expect("run make_published_datasets.py");
-        assert!(
-            out.status.success(),
-            "make_published_datasets.py failed:\n{}{}",
-            String::from_utf8_lossy(&out.stdout),
-            String::from_utf8_lossy(&out.stderr)
-        );
-        dir
+        py_files::write_files("make_published_datasets.py", "published_dataset_files")
     })
 }
 
 fn f(name: &str) -> PathBuf {
     files().join(name)
-}
-
-fn err_text<T>(r: mtdp::Result<T>) -> String {
-    match r {
-        Ok(_) => panic!("expected an error"),
-        Err(e) => e.to_string(),
-    }
-}
-
-fn assert_names(msg: &str, parts: &[&str]) {
-    for p in parts {
-        assert!(msg.contains(p), "error `{msg}` should mention `{p}`");
-    }
 }
 
 const PUSHT_KEYS: [&str; 5] = ["img", "state", "keypoint", "action", "n_contacts"];
