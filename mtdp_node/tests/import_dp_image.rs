@@ -339,30 +339,12 @@ fn set_int(data: &mut [u8], key: &str, old: u8, new: u8) {
 
 /// Imports `ckpt` expecting failure: exit status 1 and one line naming every `needle`.
 fn refused(ckpt: &Path, needles: &[&str]) {
-    let out_path = ckpt.with_extension("refused.safetensors");
-    let out = mtdp(&[
-        "import-dp".as_ref(),
-        ckpt.as_os_str(),
-        "-o".as_ref(),
-        out_path.as_os_str(),
-    ]);
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(
-        out.status.code(),
-        Some(1),
-        "expected exit 1, got {:?}: {err}",
-        out.status
+    let err = common::assert_import_refused(
+        "import-dp",
+        ckpt,
+        &ckpt.with_extension("refused.safetensors"),
+        needles,
     );
-    assert_eq!(
-        err.trim_end().lines().count(),
-        1,
-        "expected one line: {err}"
-    );
-    for n in needles {
-        assert!(err.contains(n), "expected `{n}` in: {err}");
-    }
-    assert!(!err.contains("panicked"), "{err}");
-    assert!(!out_path.exists());
     eprintln!("refused: {}", err.trim_end());
 }
 

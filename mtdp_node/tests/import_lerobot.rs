@@ -135,27 +135,12 @@ fn info_names_cameras_low_dim_layout_and_source() {
 
 /// Runs `mtdp import-lerobot` on `dir` expecting failure: status 1 and one line naming `needle`.
 fn refused(dir: &Path, needle: &str) {
-    let out = mtdp(&[
-        "import-lerobot".as_ref(),
-        dir.as_os_str(),
-        "-o".as_ref(),
-        dir.join("out.safetensors").as_os_str(),
-    ]);
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(
-        out.status.code(),
-        Some(1),
-        "expected exit 1, got {:?}: {err}",
-        out.status
+    common::assert_import_refused(
+        "import-lerobot",
+        dir,
+        &dir.join("out.safetensors"),
+        &[needle],
     );
-    assert_eq!(
-        err.trim_end().lines().count(),
-        1,
-        "expected one line: {err}"
-    );
-    assert!(err.contains(needle), "expected `{needle}` in: {err}");
-    assert!(!err.contains("panicked"), "{err}");
-    assert!(!dir.join("out.safetensors").exists());
 }
 
 fn edit_config(dir: &Path, edit: impl FnOnce(&mut serde_json::Value)) {

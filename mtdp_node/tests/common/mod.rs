@@ -119,3 +119,37 @@ pub fn succeeded(out: &std::process::Output, what: &str) -> String {
     );
     stdout
 }
+
+/// Runs `mtdp <command> input -o output` expecting a refusal: exit status 1, one line on stderr
+/// naming every `needle`, no panic, and no output file. Returns that line.
+pub fn assert_import_refused(
+    command: &str,
+    input: &std::path::Path,
+    output: &std::path::Path,
+    needles: &[&str],
+) -> String {
+    let out = run_mtdp(&[
+        command.as_ref(),
+        input.as_os_str(),
+        "-o".as_ref(),
+        output.as_os_str(),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert_eq!(
+        out.status.code(),
+        Some(1),
+        "expected exit 1, got {:?}: {err}",
+        out.status
+    );
+    assert_eq!(
+        err.trim_end().lines().count(),
+        1,
+        "expected one line: {err}"
+    );
+    for n in needles {
+        assert!(err.contains(n), "expected `{n}` in: {err}");
+    }
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(!output.exists(), "{} was written", output.display());
+    err
+}
