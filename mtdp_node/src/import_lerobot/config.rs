@@ -79,7 +79,8 @@ pub enum FeatureType {
 }
 
 impl FeatureType {
-    fn parse(s: &str) -> Option<Self> {
+    /// The type of a LeRobot feature type name (`STATE`, `VISUAL`, `ENV`, `ACTION`).
+    pub fn parse(s: &str) -> Option<Self> {
         Some(match s {
             "STATE" => Self::State,
             "VISUAL" => Self::Visual,
@@ -327,24 +328,11 @@ impl LeRobotConfig {
                 )))
             }
         };
-        let mut normalization = BTreeMap::new();
-        match f.get("normalization_mapping")? {
-            Json::Object(m) => {
-                for (k, v) in m {
-                    let Some(kind) = FeatureType::parse(k) else {
-                        continue; // e.g. REWARD / LANGUAGE: no feature of ours has that type
-                    };
-                    let mode = v.as_str().and_then(NormMode::parse).ok_or_else(|| {
-                        Error::config(format!(
-                            "config.json: normalization_mapping.{k} is {v}; supported: {}",
-                            NormMode::NAMES
-                        ))
-                    })?;
-                    normalization.insert(kind, mode);
-                }
-            }
+        let normalization = match f.get("normalization_mapping")? {
+            Json::Object(m) => parse_norm_map(m)
+                .map_err(|e| Error::config(format!("config.json: normalization_mapping.{e}")))?,
             v => return Err(Fields::bad("normalization_mapping", "a mapping", v)),
-        }
+        };
         let resize_shape = f.pair_opt("resize_shape")?;
         let crop_ratio = match obj.get("crop_ratio") {
             None | Some(Json::Null) => 1.0,
@@ -453,6 +441,26 @@ impl LeRobotConfig {
             .copied()
             .unwrap_or(NormMode::Identity)
     }
+}
+
+/// A feature-type -> mode mapping (`normalization_mapping`, or a processor step's `norm_map`).
+/// Types no feature of ours has (REWARD, LANGUAGE) are skipped. The error is
+/// `<type> is <value>; supported: ...`, for the caller to prefix with where the mapping stands.
+pub fn parse_norm_map(
+    m: &serde_json::Map<String, Json>,
+) -> std::result::Result<BTreeMap<FeatureType, NormMode>, String> {
+    let mut out = BTreeMap::new();
+    for (k, v) in m {
+        let Some(kind) = FeatureType::parse(k) else {
+            continue;
+        };
+        let mode = v
+            .as_str()
+            .and_then(NormMode::parse)
+            .ok_or_else(|| format!("{k} is {v}; supported: {}", NormMode::NAMES))?;
+        out.insert(kind, mode);
+    }
+    Ok(out)
 }
 
 /// LeRobot's key of the robot state.

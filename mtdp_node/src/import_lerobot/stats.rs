@@ -25,7 +25,7 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor};
 use serde_json::Value as Json;
 
-use super::config::{FeatureType, LeRobotConfig, NormMode};
+use super::config::{parse_norm_map, FeatureType, LeRobotConfig, NormMode};
 use crate::normalizer::Affine;
 use crate::{Error, Result};
 
@@ -128,18 +128,7 @@ fn step_set(cfg: &Json, state: &Path) -> Result<StatSet> {
     };
     let norm_map = match cfg.get("norm_map") {
         Some(Json::Object(m)) => {
-            let mut out = BTreeMap::new();
-            for (k, v) in m {
-                let Some(kind) = parse_type(k) else { continue };
-                let mode = v.as_str().and_then(NormMode::parse).ok_or_else(|| {
-                    Error::checkpoint(
-                        state,
-                        format!("norm_map.{k} is {v}; supported: {}", NormMode::NAMES),
-                    )
-                })?;
-                out.insert(kind, mode);
-            }
-            Some(out)
+            Some(parse_norm_map(m).map_err(|e| Error::checkpoint(state, format!("norm_map.{e}")))?)
         }
         _ => None,
     };
@@ -156,16 +145,6 @@ fn step_set(cfg: &Json, state: &Path) -> Result<StatSet> {
         eps,
         norm_map,
         only,
-    })
-}
-
-fn parse_type(s: &str) -> Option<FeatureType> {
-    Some(match s {
-        "STATE" => FeatureType::State,
-        "VISUAL" => FeatureType::Visual,
-        "ENV" => FeatureType::Env,
-        "ACTION" => FeatureType::Action,
-        _ => return None,
     })
 }
 
