@@ -1,5 +1,6 @@
 //! The training engine (`mtdp::engine`) computes what candle autograd computes: for every
-//! transformer family and variant (causal or not, MLP or self-attention condition encoder),
+//! transformer family and variant (causal or not, MLP or self-attention condition encoder) and
+//! both UNet families (FiLM scale+bias or bias only, kernels 3 and 5, two and three levels),
 //! with every weight random (so zero-initialised gates and heads hide nothing), the forward
 //! equals the candle module's and every parameter's gradient, and the condition's, equals
 //! `loss.backward()`'s. f32 GEMM paths within 1e-4 relative per tensor (max abs difference
@@ -10,8 +11,9 @@ use std::collections::BTreeMap;
 use candle_core::{DType, Device, Tensor, Var};
 use mtdp::config::PolicyConfig;
 use mtdp::engine::gemm::{Isa, Precision};
+use mtdp::engine::net::Network;
 use mtdp::engine::params::Layout;
-use mtdp::engine::transformer::{Input, Tape, TransformerNet};
+use mtdp::engine::transformer::Input;
 use mtdp::model::ModelConfig;
 use mtdp::policy::randn;
 
@@ -55,6 +57,25 @@ fn configs() -> Vec<(String, PolicyConfig)> {
             _ => continue,
         }
         out.push((format!("{model} (non-causal, 2 encoder layers)"), nc));
+    }
+    for model in ["dp_unet", "mudp"] {
+        let cfg = mtdp::presets::policy_config("tiny", model).unwrap();
+        out.push((model.to_string(), cfg.clone()));
+        // three levels (two downsamplings, one upsampling per level below the top), kernel 5,
+        // FiLM with bias only
+        let mut deep = cfg.clone();
+        let unet = match &mut deep.model {
+            ModelConfig::DpUnet(c) => c,
+            ModelConfig::Mudp(c) => &mut c.unet,
+            _ => unreachable!(),
+        };
+        unet.down_dims = vec![16, 32, 64];
+        unet.kernel_size = 5;
+        unet.cond_predict_scale = false;
+        out.push((
+            format!("{model} (3 levels, kernel 5, bias-only FiLM)"),
+            deep,
+        ));
     }
     out
 }
@@ -135,7 +156,7 @@ fn engine_grads(
         .map(|(k, v)| (k.clone(), v.dims().to_vec()))
         .collect();
     let layout = Layout::new(shapes.iter().map(|(k, s)| (k.as_str(), s.as_slice())));
-    let net = TransformerNet::new(&cfg.model, &layout).unwrap().unwrap();
+    let net = Network::new(&cfg.model, &layout).unwrap();
     // every buffer `off` floats past an allocation's start: the results must not depend on
     // where the buffers lie
     let shifted = |v: Vec<f32>| [vec![0f32; off], v].concat();
@@ -159,16 +180,16 @@ fn engine_grads(
         t,
         cond: Some(cond),
     };
-    let mut tape = Tape::default();
+    let mut tape = net.tape();
     let mut gbuf = shifted(vec![0f32; layout.len()]);
     let g = &mut gbuf[off..];
     // twice: the second pass reuses the tape's buffers and must give the same result
     for _ in 0..2 {
         g.iter_mut().for_each(|v| *v = 0.0);
         net.forward(isa, p, &input, &mut tape, None).unwrap();
-        let n = tape.pred.len() as f32;
+        let n = tape.pred().len() as f32;
         let dpred: Vec<f32> = tape
-            .pred
+            .pred()
             .iter()
             .zip(&target)
             .map(|(p, y)| 2.0 * (p - y) / n)
@@ -181,16 +202,17 @@ fn engine_grads(
         .iter()
         .map(|s| (s.name.clone(), g[s.range.clone()].to_vec()))
         .collect();
-    (tape.pred.clone(), grads, tape.dcond.clone())
+    (tape.pred().to_vec(), grads, tape.dcond().to_vec())
 }
 
 #[test]
-fn engine_gradients_match_candle_autograd_for_every_transformer_family() {
+fn engine_gradients_match_candle_autograd_for_every_family() {
     let isas = Isa::available();
     eprintln!(
         "GEMM paths on this machine: {:?}",
         isas.iter().map(|i| i.name()).collect::<Vec<_>>()
     );
+    let mut failures = vec![];
     for (name, cfg) in configs() {
         let c = case(&cfg, 3, 11);
         let pred = c
@@ -212,8 +234,16 @@ fn engine_gradients_match_candle_autograd_for_every_transformer_family() {
                 Precision::Bf16 => BF16_TOL,
             };
             let (got_pred, got, got_dcond) = engine_grads(&c, &cfg, isa, 0);
-            let e = rel(&got_pred, &want_pred);
-            assert!(e <= tol, "{name} [{}]: forward off by {e}", isa.name());
+            let mut check = |what: String, e: f32| {
+                if e > tol {
+                    failures.push(format!(
+                        "{name} [{}]: {what} off by {e} (tolerance {tol})",
+                        isa.name()
+                    ));
+                }
+            };
+            let e_pred = rel(&got_pred, &want_pred);
+            check("forward".into(), e_pred);
             let mut worst = (0f32, String::new());
             for (k, v) in &c.vars {
                 let want = gs
@@ -221,26 +251,22 @@ fn engine_gradients_match_candle_autograd_for_every_transformer_family() {
                     .map(values)
                     .unwrap_or_else(|| vec![0.0; v.elem_count()]);
                 let e = rel(&got[k], &want);
-                assert!(
-                    e <= tol,
-                    "{name} [{}]: gradient of {k} off by {e} (tolerance {tol})",
-                    isa.name()
-                );
+                check(format!("gradient of {k}"), e);
                 if e > worst.0 {
                     worst = (e, k.clone());
                 }
             }
             let e = rel(&got_dcond, &want_dcond);
-            assert!(e <= tol, "{name} [{}]: d(cond) off by {e}", isa.name());
+            check("d(cond)".into(), e);
             eprintln!(
-                "{name} [{}]: forward {:.1e}, worst gradient {:.1e} ({}), d(cond) {e:.1e}",
+                "{name} [{}]: forward {e_pred:.1e}, worst gradient {:.1e} ({}), d(cond) {e:.1e}",
                 isa.name(),
-                rel(&got_pred, &want_pred),
                 worst.0,
                 worst.1
             );
         }
     }
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
 
 /// The engine's results are bit for bit the same wherever its buffers lie and on whichever

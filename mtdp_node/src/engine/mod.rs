@@ -5,10 +5,15 @@
 //! of [`crate::model`] stay the reference the engine is tested against (forward and
 //! gradients).
 
+pub mod block;
+pub mod conv;
 pub mod gemm;
+pub mod group_norm;
 pub mod math;
+pub mod net;
 pub mod ops;
 pub mod params;
 pub mod transformer;
+pub mod unet;
 
 pub mod optim;

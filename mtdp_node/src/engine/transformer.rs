@@ -2,17 +2,18 @@
 //! encoder, causal masks), MTDP (the four Modulated Attention variants) and DP-DiT, forward
 //! and backward layer by layer.
 //!
-//! Every block is a list of pre-norm sublayers (self-attention, cross-attention, feed-forward)
-//! on the residual stream `x <- x + [gate *] dropout(f(norm(x) [* (1 + scale) + shift]))`; the
-//! families differ only in which sublayers a block has and which are modulated (the blocks of
-//! `nn::modulation` and `nn::transformer`, same weight names). The backward walks the same
-//! list in reverse.
+//! Every block is a [`super::block::Block`]; the families differ only in which sublayers a
+//! block has and which are modulated (the blocks of `nn::modulation` and `nn::transformer`,
+//! same weight names) and in their condition paths.
 
 use std::ops::Range;
 
+use super::block::{
+    self, modulated_block, plain_layer, sized, zeroed, Block, BlockCtx, BlockScratch, BlockTape,
+    ModulatedWidths,
+};
 use super::gemm::Isa;
-use super::math;
-use super::ops::{self, AttnShape, Dense, MaskRng, Norm, NormTape};
+use super::ops::{self, Dense, MaskRng, Norm, NormTape};
 use super::params::Layout;
 use crate::model::mtdp::Variant;
 use crate::model::ModelConfig;
@@ -24,41 +25,6 @@ enum Kind {
     DpTransformer,
     Mtdp,
     DpDit,
-}
-
-#[derive(Clone, Debug)]
-enum SubKind {
-    SelfAttn {
-        in_proj: Dense,
-        out_proj: Dense,
-        causal: bool,
-    },
-    CrossAttn {
-        q: Dense,
-        kv: Dense,
-        out_proj: Dense,
-        masked: bool,
-    },
-    Ffn {
-        l1: Dense,
-        l2: Dense,
-    },
-}
-
-/// One pre-norm sublayer; `modulation` = chunk indices (shift, scale, gate) of the block's
-/// adaLN output.
-#[derive(Clone, Debug)]
-struct Sub {
-    kind: SubKind,
-    norm: Norm,
-    modulation: Option<(usize, usize, usize)>,
-}
-
-#[derive(Clone, Debug)]
-struct Block {
-    subs: Vec<Sub>,
-    /// `adaLN_modulation.1`: silu(c) -> 6 n.
-    ada: Option<Dense>,
 }
 
 #[derive(Clone, Debug)]
@@ -138,33 +104,6 @@ pub struct Input<'a> {
     pub cond: Option<&'a [f32]>,
 }
 
-#[derive(Clone, Debug, Default)]
-struct SubTape {
-    norm: NormTape,
-    /// The sublayer function's input (after norm and modulation).
-    hin: Vec<f32>,
-    /// Its output after dropout.
-    h: Vec<f32>,
-    drop: Vec<f32>,
-    /// Attention: the projections (qkv, or q and kv), probabilities, their dropout, the heads.
-    qkv: Vec<f32>,
-    kv: Vec<f32>,
-    p: Vec<f32>,
-    pdrop: Vec<f32>,
-    y: Vec<f32>,
-    /// FFN: GELU's derivative at the pre-activation, the activation (after dropout), the
-    /// dropout mask.
-    a1: Vec<f32>,
-    g: Vec<f32>,
-    gdrop: Vec<f32>,
-}
-
-#[derive(Clone, Debug, Default)]
-struct BlockTape {
-    subs: Vec<SubTape>,
-    m: Vec<f32>,
-}
-
 /// Everything a forward keeps for its backward, and the backward's scratch; reused across
 /// steps (buffers keep their capacity).
 #[derive(Clone, Debug, Default)]
@@ -193,145 +132,13 @@ pub struct Tape {
     pub pred: Vec<f32>,
     // backward scratch
     dx: Vec<f32>,
-    dh: Vec<f32>,
-    dhin: Vec<f32>,
-    dbig: Vec<f32>,
-    dy: Vec<f32>,
-    dq: Vec<f32>,
-    dkv: Vec<f32>,
+    s: BlockScratch,
     dmemory: Vec<f32>,
-    dm: Vec<f32>,
     dsilu_c: Vec<f32>,
     dc: Vec<f32>,
     dtok: Vec<f32>,
-    scratch: Vec<f32>,
     /// The gradient of the condition input (b, To, cond_dim), when asked for.
     pub dcond: Vec<f32>,
-}
-
-fn zeroed(v: &mut Vec<f32>, n: usize) {
-    v.clear();
-    v.resize(n, 0.0);
-}
-
-fn sized(v: &mut Vec<f32>, n: usize) {
-    v.resize(n, 0.0);
-}
-
-/// The sublayers of DP's pre-norm layers and of a Modulated Attention block.
-fn attn_denses(l: &Layout, prefix: &str, n: usize) -> Result<(Dense, Dense)> {
-    Ok((
-        Dense::named(
-            l,
-            &format!("{prefix}.in_proj_weight"),
-            &format!("{prefix}.in_proj_bias"),
-            n,
-            3 * n,
-        )?,
-        Dense::new(l, &format!("{prefix}.out_proj"), n, n)?,
-    ))
-}
-
-fn self_attn(l: &Layout, prefix: &str, n: usize, causal: bool) -> Result<SubKind> {
-    let (in_proj, out_proj) = attn_denses(l, prefix, n)?;
-    Ok(SubKind::SelfAttn {
-        in_proj,
-        out_proj,
-        causal,
-    })
-}
-
-fn cross_attn(l: &Layout, prefix: &str, n: usize, masked: bool) -> Result<SubKind> {
-    let (in_proj, out_proj) = attn_denses(l, prefix, n)?;
-    Ok(SubKind::CrossAttn {
-        q: in_proj.rows(0, n),
-        kv: in_proj.rows(n, 2 * n),
-        out_proj,
-        masked,
-    })
-}
-
-fn ffn(l: &Layout, prefix: &str, n: usize) -> Result<SubKind> {
-    Ok(SubKind::Ffn {
-        l1: Dense::new(l, &format!("{prefix}.linear1"), n, 4 * n)?,
-        l2: Dense::new(l, &format!("{prefix}.linear2"), 4 * n, n)?,
-    })
-}
-
-/// `nn.TransformerEncoderLayer` / `nn.TransformerDecoderLayer` (pre-norm, affine norms).
-fn plain_layer(l: &Layout, p: &str, n: usize, cross: Option<bool>, causal: bool) -> Result<Block> {
-    let mut subs = vec![Sub {
-        kind: self_attn(l, &format!("{p}.self_attn"), n, causal)?,
-        norm: Norm::affine(l, &format!("{p}.norm1"), n)?,
-        modulation: None,
-    }];
-    let mut ffn_norm = "norm2";
-    if let Some(masked) = cross {
-        subs.push(Sub {
-            kind: cross_attn(l, &format!("{p}.multihead_attn"), n, masked)?,
-            norm: Norm::affine(l, &format!("{p}.norm2"), n)?,
-            modulation: None,
-        });
-        ffn_norm = "norm3";
-    }
-    subs.push(Sub {
-        kind: ffn(l, p, n)?,
-        norm: Norm::affine(l, &format!("{p}.{ffn_norm}"), n)?,
-        modulation: None,
-    });
-    Ok(Block { subs, ada: None })
-}
-
-/// A Modulated Attention block (`nn::modulation::ModulatedBlock`) of `variant`.
-fn modulated_block(
-    l: &Layout,
-    p: &str,
-    n: usize,
-    variant: Variant,
-    causal: bool,
-    masked: bool,
-) -> Result<Block> {
-    let mut subs = vec![];
-    let attn_mod = Some((0, 1, 2));
-    match variant {
-        Variant::MSelfAttention | Variant::DitSelfAttention => {
-            subs.push(Sub {
-                kind: self_attn(l, &format!("{p}.self_attn"), n, causal)?,
-                norm: Norm::plain(n),
-                modulation: attn_mod,
-            });
-            if variant == Variant::MSelfAttention {
-                subs.push(Sub {
-                    kind: cross_attn(l, &format!("{p}.multihead_attn"), n, masked)?,
-                    norm: Norm::affine(l, &format!("{p}.norm2"), n)?,
-                    modulation: None,
-                });
-            }
-        }
-        Variant::MCrossAttention | Variant::DitCrossAttention => {
-            if variant == Variant::MCrossAttention {
-                subs.push(Sub {
-                    kind: self_attn(l, &format!("{p}.self_attn"), n, causal)?,
-                    norm: Norm::affine(l, &format!("{p}.norm1"), n)?,
-                    modulation: None,
-                });
-            }
-            subs.push(Sub {
-                kind: cross_attn(l, &format!("{p}.multihead_attn"), n, masked)?,
-                norm: Norm::plain(n),
-                modulation: attn_mod,
-            });
-        }
-    }
-    subs.push(Sub {
-        kind: ffn(l, p, n)?,
-        norm: Norm::plain(n),
-        modulation: Some((3, 4, 5)),
-    });
-    Ok(Block {
-        subs,
-        ada: Some(Dense::new(l, &format!("{p}.adaLN_modulation.1"), n, 6 * n)?),
-    })
 }
 
 fn cond_path(
@@ -364,27 +171,16 @@ fn cond_path(
     })
 }
 
-/// A fresh dropout mask of `n` values in `buf` while training with `p > 0`, else none.
-fn drop_mask<'a>(
-    rng: Option<&mut MaskRng>,
-    buf: &'a mut Vec<f32>,
-    n: usize,
-    p: f64,
-) -> Option<&'a [f32]> {
-    let r = rng.filter(|_| p > 0.0)?;
-    r.fill(buf, n, p);
-    Some(&buf[..])
-}
-
 impl TransformerNet {
-    /// The attention shape of `b` samples, `l` query and `s` key tokens of this network.
-    fn attn_shape(&self, b: usize, l: usize, s: usize) -> AttnShape {
-        AttnShape {
-            b,
-            l,
-            s,
+    /// What this network's blocks need to know of it.
+    fn block_ctx(&self, train: bool) -> BlockCtx<'_> {
+        BlockCtx {
+            n: self.dims.n,
             heads: self.dims.heads,
-            e: self.dims.n,
+            p_drop: self.p_drop,
+            causal: self.causal.as_deref(),
+            memory_mask: self.memory_mask.as_deref(),
+            train,
         }
     }
 
@@ -466,7 +262,11 @@ impl TransformerNet {
                             modulated_block(
                                 l,
                                 &format!("model.decoder.layers.{i}"),
-                                n,
+                                ModulatedWidths {
+                                    n,
+                                    c_dim: n,
+                                    hidden: 4 * n,
+                                },
                                 c.variant,
                                 c.causal_attn,
                                 masked,
@@ -518,7 +318,11 @@ impl TransformerNet {
                             modulated_block(
                                 l,
                                 &format!("model.blocks.{i}"),
-                                n,
+                                ModulatedWidths {
+                                    n,
+                                    c_dim: n,
+                                    hidden: 4 * n,
+                                },
                                 Variant::DitSelfAttention,
                                 false,
                                 false,
@@ -553,21 +357,7 @@ impl TransformerNet {
         let (rows, mem) = ((b * d.l) as f64, (b * d.s) as f64);
         let dense = |x: &Dense, r: f64| r * (x.inp * x.out) as f64;
         let mut m = dense(&self.input_emb, rows);
-        let block_macs = |blk: &Block, r: f64, mrows: f64| {
-            let mut m = blk.ada.as_ref().map_or(0.0, |a| dense(a, b as f64));
-            for s in &blk.subs {
-                m += match &s.kind {
-                    SubKind::SelfAttn {
-                        in_proj, out_proj, ..
-                    } => dense(in_proj, r) + dense(out_proj, r),
-                    SubKind::CrossAttn {
-                        q, kv, out_proj, ..
-                    } => dense(q, r) + dense(kv, mrows) + dense(out_proj, r),
-                    SubKind::Ffn { l1, l2 } => dense(l1, r) + dense(l2, r),
-                };
-            }
-            m
-        };
+        let block_macs = |blk: &Block, r: f64, mrows: f64| blk.macs(b as f64, r, mrows);
         match &self.cond {
             Condition::Memory(cp) | Condition::MemoryAndProj(cp, _) => {
                 if let Some(e) = &cp.obs_emb {
@@ -658,11 +448,11 @@ impl TransformerNet {
                 ops::silu(&tape.dit_h0, &mut tape.dit_h1);
                 t2.forward(isa, p, &tape.dit_h1, b, &mut tape.c);
                 if let (Some(e), Some(cond)) = (cond_emb, inp.cond) {
-                    sized(&mut tape.scratch, b * n);
-                    e.forward(isa, p, cond, b, &mut tape.scratch);
+                    sized(&mut tape.s.scratch, b * n);
+                    e.forward(isa, p, cond, b, &mut tape.s.scratch);
                     tape.c
                         .iter_mut()
-                        .zip(&tape.scratch)
+                        .zip(&tape.s.scratch)
                         .for_each(|(a, c)| *a += c);
                 }
             }
@@ -688,7 +478,8 @@ impl TransformerNet {
         let silu_c = std::mem::take(&mut tape.silu_c);
         let mut blocks = std::mem::take(&mut tape.blocks);
         for (blk, bt) in self.blocks.iter().zip(blocks.iter_mut()) {
-            self.block_forward(
+            block::forward(
+                &self.block_ctx(false),
                 isa,
                 p,
                 blk,
@@ -698,7 +489,7 @@ impl TransformerNet {
                 &memory,
                 &silu_c,
                 rng.as_deref_mut(),
-                &mut tape.scratch,
+                &mut tape.s.scratch,
             );
         }
         tape.blocks = blocks;
@@ -739,15 +530,15 @@ impl TransformerNet {
         sized(&mut tape.temb, b * n);
         ops::time_embedding(inp.t, n, &mut tape.temb);
         if let (Some(e), Some(cond)) = (&cp.obs_emb, inp.cond) {
-            sized(&mut tape.scratch, b * to * n);
-            e.forward(isa, p, cond, b * to, &mut tape.scratch);
+            sized(&mut tape.s.scratch, b * to * n);
+            e.forward(isa, p, cond, b * to, &mut tape.s.scratch);
         }
         let pos = &p[cp.pos_emb.clone()];
         for bi in 0..b {
             let tok = &mut tape.tokens[bi * s * n..(bi + 1) * s * n];
             tok[..n].copy_from_slice(&tape.temb[bi * n..(bi + 1) * n]);
             if s > 1 {
-                tok[n..].copy_from_slice(&tape.scratch[bi * to * n..(bi + 1) * to * n]);
+                tok[n..].copy_from_slice(&tape.s.scratch[bi * to * n..(bi + 1) * to * n]);
             }
             tok.iter_mut().zip(pos).for_each(|(x, q)| *x += q);
         }
@@ -771,7 +562,8 @@ impl TransformerNet {
                 let mut x = tape.tokens.clone();
                 let mut bts = std::mem::take(&mut tape.enc_blocks);
                 for (blk, bt) in layers.iter().zip(bts.iter_mut()) {
-                    self.block_forward(
+                    block::forward(
+                        &self.block_ctx(false),
                         isa,
                         p,
                         blk,
@@ -781,7 +573,7 @@ impl TransformerNet {
                         &[],
                         &[],
                         rng.as_deref_mut(),
-                        &mut tape.scratch,
+                        &mut tape.s.scratch,
                     );
                 }
                 tape.enc_blocks = bts;
@@ -789,129 +581,6 @@ impl TransformerNet {
             }
         }
         Ok(())
-    }
-
-    /// One block on the residual stream `x` (b*l, n); `(b, l, s)`: batch, tokens, memory tokens.
-    #[allow(clippy::too_many_arguments)]
-    fn block_forward(
-        &self,
-        isa: Isa,
-        p: &[f32],
-        blk: &Block,
-        bt: &mut BlockTape,
-        x: &mut [f32],
-        (b, l, s): (usize, usize, usize),
-        memory: &[f32],
-        silu_c: &[f32],
-        mut rng: Option<&mut MaskRng>,
-        scratch: &mut Vec<f32>,
-    ) {
-        let d = self.dims;
-        let n = d.n;
-        let rows = b * l;
-        if bt.subs.len() != blk.subs.len() {
-            bt.subs = vec![SubTape::default(); blk.subs.len()];
-        }
-        if let Some(ada) = &blk.ada {
-            sized(&mut bt.m, b * 6 * n);
-            ada.forward(isa, p, silu_c, b, &mut bt.m);
-        }
-        for (sub, st) in blk.subs.iter().zip(bt.subs.iter_mut()) {
-            sized(&mut st.hin, rows * n);
-            sub.norm.forward(p, x, rows, &mut st.hin, &mut st.norm);
-            if let Some((sh, sc, _)) = sub.modulation {
-                ops::modulate(&mut st.hin, b, l, n, &bt.m, 6, sh, sc);
-            }
-            sized(&mut st.h, rows * n);
-            let pd = self.p_drop;
-            match &sub.kind {
-                SubKind::SelfAttn {
-                    in_proj,
-                    out_proj,
-                    causal,
-                } => {
-                    sized(&mut st.qkv, rows * 3 * n);
-                    in_proj.forward(isa, p, &st.hin, rows, &mut st.qkv);
-                    let sh = self.attn_shape(b, l, l);
-                    let drop =
-                        drop_mask(rng.as_deref_mut(), &mut st.pdrop, b * d.heads * l * l, pd);
-                    sized(&mut st.y, rows * n);
-                    let mask = if *causal {
-                        self.causal.as_deref()
-                    } else {
-                        None
-                    };
-                    ops::attention(
-                        sh,
-                        &st.qkv,
-                        3 * n,
-                        &st.qkv[n..],
-                        3 * n,
-                        &st.qkv[2 * n..],
-                        3 * n,
-                        mask,
-                        &mut st.p,
-                        drop,
-                        &mut st.y,
-                        scratch,
-                    );
-                    out_proj.forward(isa, p, &st.y, rows, &mut st.h);
-                }
-                SubKind::CrossAttn {
-                    q,
-                    kv,
-                    out_proj,
-                    masked,
-                } => {
-                    sized(&mut st.qkv, rows * n);
-                    q.forward(isa, p, &st.hin, rows, &mut st.qkv);
-                    sized(&mut st.kv, b * s * 2 * n);
-                    kv.forward(isa, p, memory, b * s, &mut st.kv);
-                    let sh = self.attn_shape(b, l, s);
-                    let drop =
-                        drop_mask(rng.as_deref_mut(), &mut st.pdrop, b * d.heads * l * s, pd);
-                    sized(&mut st.y, rows * n);
-                    let mask = if *masked {
-                        self.memory_mask.as_deref()
-                    } else {
-                        None
-                    };
-                    ops::attention(
-                        sh,
-                        &st.qkv,
-                        n,
-                        &st.kv,
-                        2 * n,
-                        &st.kv[n..],
-                        2 * n,
-                        mask,
-                        &mut st.p,
-                        drop,
-                        &mut st.y,
-                        scratch,
-                    );
-                    out_proj.forward(isa, p, &st.y, rows, &mut st.h);
-                }
-                SubKind::Ffn { l1, l2 } => {
-                    sized(&mut st.a1, rows * 4 * n);
-                    sized(&mut st.g, rows * 4 * n);
-                    l1.forward(isa, p, &st.hin, rows, &mut st.a1);
-                    // a1 becomes gelu'(pre-activation), all the backward needs of it
-                    math::gelu_keep_grad(&mut st.a1, &mut st.g);
-                    if let Some(r) = rng.as_deref_mut().filter(|_| pd > 0.0) {
-                        r.fill(&mut st.gdrop, rows * 4 * n, pd);
-                        ops::apply_mask(&mut st.g, &st.gdrop);
-                    }
-                    l2.forward(isa, p, &st.g, rows, &mut st.h);
-                }
-            }
-            if let Some(r) = rng.as_deref_mut().filter(|_| pd > 0.0) {
-                r.fill(&mut st.drop, rows * n, pd);
-                ops::apply_mask(&mut st.h, &st.drop);
-            }
-            let gate = sub.modulation.map(|(_, _, g)| (&bt.m[..], 6, g));
-            ops::residual(x, &st.h, b, l, n, gate);
-        }
     }
 
     /// Backward from `dpred` (b, l, output_dim) after [`Self::forward`] on the same tape: adds
@@ -940,33 +609,33 @@ impl TransformerNet {
         zeroed(&mut t.dsilu_c, b * n);
         zeroed(&mut t.dmemory, b * s * n);
         sized(&mut t.dx, rows * n);
-        sized(&mut t.dh, rows * n);
+        sized(&mut t.s.dh, rows * n);
         // --- output ---
         match &self.fin {
             Final::Norm(norm, head) => {
-                head.backward(isa, p, &t.fin_h, dpred, rows, Some(&mut t.dh), false, g);
+                head.backward(isa, p, &t.fin_h, dpred, rows, Some(&mut t.s.dh), false, g);
                 norm.backward(
                     p,
                     &t.fin_norm,
-                    &t.dh,
+                    &t.s.dh,
                     rows,
                     &mut t.dx,
                     false,
                     g,
-                    &mut t.scratch,
+                    &mut t.s.scratch,
                 );
             }
             Final::Modulated(ada, head) => {
-                head.backward(isa, p, &t.fin_h, dpred, rows, Some(&mut t.dh), false, g);
-                zeroed(&mut t.dm, b * 2 * n);
+                head.backward(isa, p, &t.fin_h, dpred, rows, Some(&mut t.s.dh), false, g);
+                zeroed(&mut t.s.dm, b * 2 * n);
                 ops::modulate_backward(
-                    &mut t.dh,
+                    &mut t.s.dh,
                     &t.fin_norm.xhat,
                     b,
                     l,
                     n,
                     &t.fin_m,
-                    &mut t.dm,
+                    &mut t.s.dm,
                     2,
                     0,
                     1,
@@ -974,14 +643,14 @@ impl TransformerNet {
                 Norm::plain(n).backward(
                     p,
                     &t.fin_norm,
-                    &t.dh,
+                    &t.s.dh,
                     rows,
                     &mut t.dx,
                     false,
                     g,
-                    &mut t.scratch,
+                    &mut t.s.scratch,
                 );
-                ada.backward(isa, p, &t.silu_c, &t.dm, b, Some(&mut t.dsilu_c), true, g);
+                ada.backward(isa, p, &t.silu_c, &t.s.dm, b, Some(&mut t.dsilu_c), true, g);
             }
         }
         // --- blocks, last first ---
@@ -992,7 +661,8 @@ impl TransformerNet {
         let memory = std::mem::take(&mut t.memory);
         let silu_c = std::mem::take(&mut t.silu_c);
         for (blk, bt) in self.blocks.iter().zip(blocks.iter()).rev() {
-            self.block_backward(
+            block::backward(
+                &self.block_ctx(t.train),
                 isa,
                 p,
                 blk,
@@ -1004,7 +674,7 @@ impl TransformerNet {
                 &mut dmemory,
                 &mut dsilu_c,
                 g,
-                t,
+                &mut t.s,
             );
         }
         t.blocks = blocks;
@@ -1041,19 +711,19 @@ impl TransformerNet {
                 sized(&mut t.dc, b * n);
                 t.dc.copy_from_slice(&dsilu_c);
                 ops::silu_backward(&t.c, &mut t.dc);
-                sized(&mut t.dh, b * n);
+                sized(&mut t.s.dh, b * n);
                 t2.backward(
                     isa,
                     p,
                     &t.dit_h1,
                     &t.dc,
                     b,
-                    Some(&mut t.dh[..b * n]),
+                    Some(&mut t.s.dh[..b * n]),
                     false,
                     g,
                 );
-                ops::silu_backward(&t.dit_h0, &mut t.dh[..b * n]);
-                t0.backward(isa, p, &t.temb, &t.dh[..b * n], b, None, false, g);
+                ops::silu_backward(&t.dit_h0, &mut t.s.dh[..b * n]);
+                t0.backward(isa, p, &t.temb, &t.s.dh[..b * n], b, None, false, g);
                 if let (Some(e), Some(cond)) = (cond_emb, inp.cond) {
                     let dcond = want_dcond.then_some(&mut t.dcond[..]);
                     e.backward(isa, p, cond, &t.dc, b, dcond, false, g);
@@ -1083,23 +753,23 @@ impl TransformerNet {
         sized(&mut t.dtok, b * s * n);
         match &cp.encoder {
             CondEncoder::Mlp(a, c) => {
-                sized(&mut t.dbig, b * s * 4 * n);
+                sized(&mut t.s.dbig, b * s * 4 * n);
                 c.backward(
                     isa,
                     p,
                     &t.enc_g,
                     dmemory,
                     b * s,
-                    Some(&mut t.dbig),
+                    Some(&mut t.s.dbig),
                     false,
                     g,
                 );
-                ops::mish_backward(&t.enc_a, &mut t.dbig);
+                ops::mish_backward(&t.enc_a, &mut t.s.dbig);
                 a.backward(
                     isa,
                     p,
                     &t.tokens,
-                    &t.dbig,
+                    &t.s.dbig,
                     b * s,
                     Some(&mut t.dtok),
                     false,
@@ -1112,7 +782,8 @@ impl TransformerNet {
                 let mut none_m = vec![];
                 let mut none_c = vec![];
                 for (blk, bt) in layers.iter().zip(bts.iter()).rev() {
-                    self.block_backward(
+                    block::backward(
+                        &self.block_ctx(t.train),
                         isa,
                         p,
                         blk,
@@ -1124,7 +795,7 @@ impl TransformerNet {
                         &mut none_m,
                         &mut none_c,
                         g,
-                        t,
+                        &mut t.s,
                     );
                 }
                 t.enc_blocks = bts;
@@ -1140,150 +811,15 @@ impl TransformerNet {
         }
         if let (Some(e), Some(cond)) = (&cp.obs_emb, inp.cond) {
             // the obs tokens' gradients, (b*To, n)
-            sized(&mut t.scratch, b * to * n);
+            sized(&mut t.s.scratch, b * to * n);
             for bi in 0..b {
-                t.scratch[bi * to * n..(bi + 1) * to * n]
+                t.s.scratch[bi * to * n..(bi + 1) * to * n]
                     .copy_from_slice(&t.dtok[(bi * s + 1) * n..(bi + 1) * s * n]);
             }
-            let ds = std::mem::take(&mut t.scratch);
+            let ds = std::mem::take(&mut t.s.scratch);
             let dcond = want_dcond.then_some(&mut t.dcond[..]);
             e.backward(isa, p, cond, &ds, b * to, dcond, false, g);
-            t.scratch = ds;
-        }
-    }
-
-    #[allow(clippy::too_many_arguments)]
-    fn block_backward(
-        &self,
-        isa: Isa,
-        p: &[f32],
-        blk: &Block,
-        bt: &BlockTape,
-        dx: &mut [f32],
-        (b, l, s): (usize, usize, usize),
-        memory: &[f32],
-        silu_c: &[f32],
-        dmemory: &mut [f32],
-        dsilu_c: &mut [f32],
-        g: &mut [f32],
-        t: &mut Tape,
-    ) {
-        let d = self.dims;
-        let n = d.n;
-        let rows = b * l;
-        if blk.ada.is_some() {
-            zeroed(&mut t.dm, b * 6 * n);
-        }
-        sized(&mut t.dh, rows * n);
-        sized(&mut t.dhin, rows * n);
-        let train_drop = t.train && self.p_drop > 0.0;
-        for (sub, st) in blk.subs.iter().zip(bt.subs.iter()).rev() {
-            // residual: d(h) = dx [* gate]
-            match sub.modulation {
-                Some((_, _, gi)) => {
-                    ops::gate_backward(dx, &st.h, b, l, n, &bt.m, &mut t.dm, 6, gi, &mut t.dh)
-                }
-                None => t.dh.copy_from_slice(dx),
-            }
-            if train_drop {
-                ops::apply_mask(&mut t.dh, &st.drop);
-            }
-            match &sub.kind {
-                SubKind::SelfAttn {
-                    in_proj,
-                    out_proj,
-                    causal: _,
-                } => {
-                    sized(&mut t.dy, rows * n);
-                    out_proj.backward(isa, p, &st.y, &t.dh, rows, Some(&mut t.dy), false, g);
-                    sized(&mut t.dq, rows * n);
-                    zeroed(&mut t.dkv, rows * 2 * n);
-                    let sh = self.attn_shape(b, l, l);
-                    let drop = train_drop.then_some(&st.pdrop[..]);
-                    ops::attention_backward(
-                        sh,
-                        &st.qkv,
-                        3 * n,
-                        &st.qkv[n..],
-                        3 * n,
-                        &st.qkv[2 * n..],
-                        3 * n,
-                        &st.p,
-                        drop,
-                        &t.dy,
-                        &mut t.dq,
-                        &mut t.dkv,
-                        &mut t.scratch,
-                    );
-                    sized(&mut t.dbig, rows * 3 * n);
-                    for r in 0..rows {
-                        let o = &mut t.dbig[r * 3 * n..(r + 1) * 3 * n];
-                        o[..n].copy_from_slice(&t.dq[r * n..(r + 1) * n]);
-                        o[n..].copy_from_slice(&t.dkv[r * 2 * n..(r + 1) * 2 * n]);
-                    }
-                    in_proj.backward(isa, p, &st.hin, &t.dbig, rows, Some(&mut t.dhin), false, g);
-                }
-                SubKind::CrossAttn {
-                    q,
-                    kv,
-                    out_proj,
-                    masked: _,
-                } => {
-                    sized(&mut t.dy, rows * n);
-                    out_proj.backward(isa, p, &st.y, &t.dh, rows, Some(&mut t.dy), false, g);
-                    sized(&mut t.dbig, rows * n);
-                    zeroed(&mut t.dkv, b * s * 2 * n);
-                    let sh = self.attn_shape(b, l, s);
-                    let drop = train_drop.then_some(&st.pdrop[..]);
-                    ops::attention_backward(
-                        sh,
-                        &st.qkv,
-                        n,
-                        &st.kv,
-                        2 * n,
-                        &st.kv[n..],
-                        2 * n,
-                        &st.p,
-                        drop,
-                        &t.dy,
-                        &mut t.dbig,
-                        &mut t.dkv,
-                        &mut t.scratch,
-                    );
-                    q.backward(isa, p, &st.hin, &t.dbig, rows, Some(&mut t.dhin), false, g);
-                    kv.backward(isa, p, memory, &t.dkv, b * s, Some(dmemory), true, g);
-                }
-                SubKind::Ffn { l1, l2 } => {
-                    sized(&mut t.dbig, rows * 4 * n);
-                    l2.backward(isa, p, &st.g, &t.dh, rows, Some(&mut t.dbig), false, g);
-                    if train_drop {
-                        ops::apply_mask(&mut t.dbig, &st.gdrop);
-                    }
-                    math::mul_in_place(&mut t.dbig, &st.a1);
-                    l1.backward(isa, p, &st.hin, &t.dbig, rows, Some(&mut t.dhin), false, g);
-                }
-            }
-            if let Some((sh, sc, _)) = sub.modulation {
-                ops::modulate_backward(
-                    &mut t.dhin,
-                    &st.norm.xhat,
-                    b,
-                    l,
-                    n,
-                    &bt.m,
-                    &mut t.dm,
-                    6,
-                    sh,
-                    sc,
-                );
-            }
-            sub.norm
-                .backward(p, &st.norm, &t.dhin, rows, dx, true, g, &mut t.scratch);
-        }
-        if let Some(ada) = &blk.ada {
-            let dm = std::mem::take(&mut t.dm);
-            ada.backward(isa, p, silu_c, &dm, b, Some(dsilu_c), true, g);
-            t.dm = dm;
+            t.s.scratch = ds;
         }
     }
 }

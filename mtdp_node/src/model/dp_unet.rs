@@ -49,6 +49,45 @@ fn d_true() -> bool {
     true
 }
 
+/// `conv`'s map on `x` (B, C, L), computed as a height-1 2-D convolution.
+///
+/// candle-core 0.11.1's 1-D convolution returns wrong kernel gradients for batches of more than
+/// one sequence (its backward convolves with a non-contiguous kernel; the 2-D path gets the
+/// same gradient right), so every convolution of the UNets goes through `conv2d`: the same
+/// forward, and gradients that `tests/engine_grad.rs` checks against the training engine's.
+pub(crate) fn conv1d(conv: &Conv1d, x: &Tensor) -> Result<Tensor> {
+    let cfg = conv.config();
+    conv1d_raw(x, conv.weight(), conv.bias(), cfg.padding, cfg.stride)
+}
+
+/// `x` (B, C_in, L) convolved with `w` (C_out, C_in, K) through `conv2d` (see [`conv1d`]).
+fn conv1d_raw(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    padding: usize,
+    stride: usize,
+) -> Result<Tensor> {
+    let x = if padding > 0 {
+        x.pad_with_zeros(2, padding, padding)?
+    } else {
+        x.clone()
+    };
+    // only the positions the strided windows reach: candle's 2-D backward sizes the input
+    // gradient from the height alone and would miss a trailing column no window covers
+    let (l, k) = (x.dim(2)?, w.dim(2)?);
+    let used = (l - k) / stride * stride + k;
+    let x = if used < l { x.narrow(2, 0, used)? } else { x };
+    let y = x
+        .unsqueeze(2)?
+        .conv2d(&w.unsqueeze(2)?, 0, stride, 1, 1)?
+        .squeeze(2)?;
+    Ok(match bias {
+        Some(b) => y.broadcast_add(&b.reshape((1, (), 1))?)?,
+        None => y,
+    })
+}
+
 /// `Conv1d(k, pad k/2) -> GroupNorm -> Mish` (`block.0`, `block.1`).
 #[derive(Clone, Debug)]
 pub(crate) struct Conv1dBlock {
@@ -86,7 +125,7 @@ impl Conv1dBlock {
     }
 
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        mish(&self.norm.forward(&self.conv.forward(x)?)?)
+        mish(&self.norm.forward(&conv1d(&self.conv, x)?)?)
     }
 }
 
@@ -146,7 +185,7 @@ impl CondResBlock {
         };
         let out = self.block1.forward(&out)?;
         let res = match &self.residual_conv {
-            Some(c) => c.forward(x)?,
+            Some(c) => conv1d(c, x)?,
             None => x.clone(),
         };
         Ok((out + res)?)
@@ -206,11 +245,7 @@ impl Upsample {
         let w = self.native.weight();
         let flip = Tensor::new((0..Self::K as u32).rev().collect::<Vec<_>>(), x.device())?;
         let w = w.transpose(0, 1)?.contiguous()?.index_select(&flip, 2)?;
-        let y = up.conv1d(&w, 0, 1, 1, 1)?;
-        Ok(match self.native.bias() {
-            Some(bias) => y.broadcast_add(&bias.reshape((1, (), 1))?)?,
-            None => y,
-        })
+        conv1d_raw(&up, &w, self.native.bias(), 0, 1)
     }
 }
 
@@ -457,7 +492,7 @@ impl ConditionalUnet1D {
             x = stage.second.forward(&x, &global, &t, cond, train)?;
             skips.push(x.clone());
             if let Some(d) = &stage.down {
-                x = d.forward(&x)?;
+                x = conv1d(d, &x)?;
             }
         }
         for m in &self.mid {
@@ -476,7 +511,7 @@ impl ConditionalUnet1D {
                 x = u.forward_t(&x, train)?;
             }
         }
-        let x = self.final_conv.forward(&self.final_block.forward(&x)?)?;
+        let x = conv1d(&self.final_conv, &self.final_block.forward(&x)?)?;
         Ok(x.transpose(1, 2)?.contiguous()?)
     }
 }
@@ -525,5 +560,62 @@ mod tests {
             .to_scalar::<f32>()
             .unwrap();
         assert!(d < 1e-5, "max abs difference {d}");
+    }
+
+    /// The kernel gradient of a batch is the sum of the per-sequence kernel gradients (what
+    /// candle's own 1-D convolution gets wrong), for every convolution shape the UNets use.
+    #[test]
+    fn conv1d_kernel_gradient_of_a_batch_is_the_sum_over_its_sequences() {
+        let dev = Device::Cpu;
+        let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(3);
+        let mut randn = |dims: &[usize]| crate::policy::randn(&mut rng, dims, &dev).unwrap();
+        // (k, padding, stride, length): 1x1 residual / final convs, blocks, downsampling
+        for (k, pad, stride, l) in [
+            (1, 0, 1, 7),
+            (3, 1, 1, 8),
+            (5, 2, 1, 8),
+            (3, 1, 2, 8),
+            (3, 1, 2, 7),
+        ] {
+            let x = randn(&[3, 4, l]);
+            let w = candle_core::Var::from_tensor(&randn(&[5, 4, k])).unwrap();
+            let cfg = Conv1dConfig {
+                padding: pad,
+                stride,
+                ..Default::default()
+            };
+            let conv = Conv1d::new(w.as_tensor().clone(), None, cfg);
+            let want_y = conv.forward(&x).unwrap();
+            let y = conv1d(&conv, &x).unwrap();
+            assert_eq!(y.dims(), want_y.dims());
+            let r = randn(y.dims());
+            let grad = |x: &Tensor, r: &Tensor| -> Vec<f32> {
+                let loss = (conv1d(&conv, x).unwrap() * r).unwrap().sum_all().unwrap();
+                let g = loss.backward().unwrap();
+                g.get(w.as_tensor())
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1()
+                    .unwrap()
+            };
+            let batch = grad(&x, &r);
+            let mut sum = vec![0f32; batch.len()];
+            for i in 0..3 {
+                let gi = grad(&x.narrow(0, i, 1).unwrap(), &r.narrow(0, i, 1).unwrap());
+                sum.iter_mut().zip(gi).for_each(|(s, g)| *s += g);
+            }
+            let d = batch
+                .iter()
+                .zip(&sum)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0f32, f32::max);
+            assert!(
+                d < 1e-4,
+                "k {k} stride {stride} length {l}: kernel gradient off by {d}"
+            );
+            let dy = (y - want_y).unwrap().abs().unwrap().max_all().unwrap();
+            assert!(dy.to_scalar::<f32>().unwrap() < 1e-5);
+        }
     }
 }

@@ -156,7 +156,8 @@ impl TrainConfig {
         let engine = match self.engine {
             Some(Engine::Fast) if !supported => {
                 return Err(Error::config(format!(
-                    "engine: fast does not train the {} family yet; use engine: reference",
+                    "engine: fast does not train the {} family with time_as_cond: false; \
+                     use engine: reference",
                     self.policy.model.family()
                 )))
             }

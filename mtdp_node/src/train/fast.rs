@@ -16,10 +16,11 @@ use rand::SeedableRng;
 
 use crate::dataset::sequence::SequenceDataset;
 use crate::engine::gemm::{Isa, Precision};
+use crate::engine::net::{NetTape, Network};
 use crate::engine::ops::MaskRng;
 use crate::engine::optim::{FlatAdamW, FlatEma};
 use crate::engine::params::Layout;
-use crate::engine::transformer::{Input, Tape, TransformerNet};
+use crate::engine::transformer::Input;
 use crate::policy::Policy;
 use crate::train::ema::EmaConfig;
 use crate::train::optim::AdamWConfig;
@@ -27,7 +28,7 @@ use crate::{Error, Result};
 
 /// One data-parallel worker's buffers, kept across steps.
 struct Worker {
-    tape: Tape,
+    tape: NetTape,
     grads: Vec<f32>,
 }
 
@@ -42,7 +43,9 @@ pub struct FastStep {
 /// The fast engine's training state: parameters, gradients, optimizer moments and EMA in
 /// flat buffers of one [`Layout`].
 pub struct FastBackend {
-    net: TransformerNet,
+    net: Network,
+    /// The action horizon (the UNet's sequence length).
+    horizon: usize,
     layout: Layout,
     pub isa: Isa,
     params: Vec<f32>,
@@ -54,12 +57,10 @@ pub struct FastBackend {
     vision: Vec<(Range<usize>, Var)>,
 }
 
-/// Whether the fast engine trains `policy`'s network family.
+/// Whether the fast engine trains `policy`'s network: every family, except diffusion_policy's
+/// encoder-only DP-Transformer (`time_as_cond: false`).
 pub fn supports(cfg: &crate::config::PolicyConfig) -> bool {
-    !matches!(
-        cfg.model,
-        crate::model::ModelConfig::DpUnet(_) | crate::model::ModelConfig::Mudp(_)
-    )
+    !matches!(&cfg.model, crate::model::ModelConfig::DpTransformer(c) if !c.time_as_cond)
 }
 
 /// The GEMM path of `precision` on this machine, or why there is none.
@@ -93,12 +94,7 @@ impl FastBackend {
             .map(|(k, v)| (k.clone(), v.dims().to_vec()))
             .collect();
         let layout = Layout::new(shapes.iter().map(|(k, s)| (k.as_str(), s.as_slice())));
-        let net = TransformerNet::new(&policy.config().model, &layout)?.ok_or_else(|| {
-            Error::config(format!(
-                "engine: fast does not train the {} family yet; use engine: reference",
-                policy.config().model.family()
-            ))
-        })?;
+        let net = Network::new(&policy.config().model, &layout)?;
         let mut params = vec![0f32; layout.len()];
         let mut vision = vec![];
         for s in layout.slots() {
@@ -114,10 +110,11 @@ impl FastBackend {
             grads: vec![0.0; layout.len()],
             workers: (0..workers.max(1))
                 .map(|_| Worker {
-                    tape: Tape::default(),
+                    tape: net.tape(),
                     grads: vec![0.0; layout.len()],
                 })
                 .collect(),
+            horizon: policy.config().horizon,
             net,
             layout,
             isa,
@@ -294,15 +291,16 @@ impl FastBackend {
     /// Sets the number of data-parallel workers (a resumed run keeps its own).
     pub fn set_workers(&mut self, n: usize) {
         let len = self.layout.len();
+        let net = &self.net;
         self.workers.resize_with(n.max(1), || Worker {
-            tape: Tape::default(),
+            tape: net.tape(),
             grads: vec![0.0; len],
         });
     }
 
     /// Multiply-adds of one training step's dense layers per sample (forward + backward).
     pub fn macs_per_sample(&self) -> f64 {
-        3.0 * self.net.forward_macs(1)
+        3.0 * self.net.forward_macs(1, self.horizon)
     }
 }
 
@@ -357,7 +355,7 @@ impl ShardData {
 
 /// One shard: returns (loss, samples, forward seconds); leaves its gradients in `w.grads`.
 fn shard(
-    net: &TransformerNet,
+    net: &Network,
     params: &[f32],
     isa: Isa,
     vision: &[(Range<usize>, Var)],
@@ -373,7 +371,7 @@ fn shard(
     };
     let mut mrng = MaskRng::new(d.drop_seed);
     net.forward(isa, params, &input, &mut w.tape, Some(&mut mrng))?;
-    let pred = &w.tape.pred;
+    let pred = w.tape.pred();
     let n = pred.len() as f64;
     let mut loss = 0f64;
     let mut dpred = vec![0f32; pred.len()];
@@ -396,7 +394,7 @@ fn shard(
         graph.is_some(),
     )?;
     if let Some(cond) = graph {
-        let dcond = Tensor::from_slice(&w.tape.dcond, cond.dims(), &Device::Cpu)?;
+        let dcond = Tensor::from_slice(w.tape.dcond(), cond.dims(), &Device::Cpu)?;
         let surrogate = (cond * dcond)?.sum_all()?;
         let gs = surrogate.backward()?;
         for (r, v) in vision {
