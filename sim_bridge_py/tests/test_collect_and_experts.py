@@ -25,7 +25,7 @@ def test_pusht_expert_solves_test_seeds():
 
 
 @pytest.mark.robosuite
-@pytest.mark.parametrize("task", ["lift", "can", "square"])
+@pytest.mark.parametrize("task", ["lift", "can", "square", "tool_hang", "transport"])
 def test_robosuite_expert_succeeds(task: str):
     cfg = load_config(task)
     env = make_env(cfg, images=False)

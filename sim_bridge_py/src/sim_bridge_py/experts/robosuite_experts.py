@@ -365,7 +365,11 @@ class SquareExpert(_StateMachineExpert):
 
 
 def make_robosuite_expert(task: str) -> Any:
-    experts = {"lift": LiftExpert, "can": CanExpert, "square": SquareExpert}
+    from .tool_hang_expert import ToolHangExpert
+    from .transport_expert import TransportExpert
+
+    experts: dict[str, type] = {"lift": LiftExpert, "can": CanExpert, "square": SquareExpert,
+                                "tool_hang": ToolHangExpert, "transport": TransportExpert}
     if task not in experts:
         raise NotImplementedError(f"no scripted expert for {task!r} yet (have: {sorted(experts)})")
     return experts[task]()
