@@ -537,7 +537,8 @@ fn engines_record_themselves_and_resume_only_as_themselves() {
 }
 
 /// A diverging run stops at the step whose loss is not finite, with a message naming it and
-/// how to go on; the UNet families are refused by `engine: fast` with the engine to use.
+/// how to go on; a network the fast engine does not train is refused by `engine: fast` with
+/// the engine to use, and trains on the reference engine by default.
 #[test]
 fn divergence_names_the_step_and_unsupported_families_name_the_engine() {
     let dir = tmp("diverge");
@@ -560,12 +561,28 @@ fn divergence_names_the_step_and_unsupported_families_name_the_engine() {
         e.contains("at step") || e.contains("gradient norm"),
         "divergence error: {e}"
     );
+    // the UNets train on the fast engine; diffusion_policy's encoder-only DP-Transformer
+    // (time_as_cond: false) does not, and is told which engine does
     let mut unet = config(&dir, "zarr", "state", 20);
     unet.engine = Some(mtdp::train::config::Engine::Fast);
     unet.policy.model = mtdp::presets::policy_config("tiny", "dp_unet")
         .unwrap()
         .model;
-    let e = unet.resolved_engine().err().unwrap().to_string();
+    let (engine, _) = unet.resolved_engine().unwrap();
+    assert_eq!(engine, mtdp::train::config::Engine::Fast);
+    let mut enc = config(&dir, "zarr", "state", 20);
+    enc.engine = Some(mtdp::train::config::Engine::Fast);
+    let mut model = mtdp::presets::policy_config("tiny", "dp_transformer")
+        .unwrap()
+        .model;
+    if let mtdp::model::ModelConfig::DpTransformer(c) = &mut model {
+        c.time_as_cond = false;
+    }
+    enc.policy.model = model;
+    let e = enc.resolved_engine().err().unwrap().to_string();
     assert!(e.contains("engine: reference"), "{e}");
+    enc.engine = None;
+    let (engine, _) = enc.resolved_engine().unwrap();
+    assert_eq!(engine, mtdp::train::config::Engine::Reference);
     std::fs::remove_dir_all(&dir).ok();
 }
