@@ -259,61 +259,44 @@ impl Conv {
         self.repack(p, &mut tape.w);
         let to = self.t_out(t);
         let bias = self.b.as_ref().map(|r| &p[r.clone()]);
-        match self.kind {
-            Kind::Forward { .. } => {
-                gemm(
-                    isa,
-                    Trans::N,
-                    Trans::T,
-                    rows,
-                    n,
-                    w,
-                    &tape.col,
-                    w,
-                    &tape.w,
-                    w,
-                    y,
-                    n,
-                    false,
-                );
-                if let Some(bias) = bias {
-                    for r in y[..rows * co].chunks_exact_mut(co) {
-                        r.iter_mut().zip(bias).for_each(|(y, b)| *y += b);
-                    }
-                }
-            }
+        // a transposed convolution's GEMM writes 2-row windows, scattered into `y` below
+        let out: &mut [f32] = match self.kind {
+            Kind::Forward { .. } => y,
             Kind::Up2 => {
                 tape.z.resize(rows * n, 0.0);
-                gemm(
-                    isa,
-                    Trans::N,
-                    Trans::T,
-                    rows,
-                    n,
-                    w,
-                    &tape.col,
-                    w,
-                    &tape.w,
-                    w,
-                    &mut tape.z,
-                    n,
-                    false,
-                );
-                let wins = t + 1;
-                for bi in 0..b {
-                    for m in 0..t {
-                        let even = &tape.z[(bi * wins + m) * n..(bi * wins + m) * n + co];
-                        let odd = &tape.z[(bi * wins + m + 1) * n + co..(bi * wins + m + 2) * n];
-                        let y0 = (bi * to + 2 * m) * co;
-                        y[y0..y0 + co].copy_from_slice(even);
-                        y[y0 + co..y0 + 2 * co].copy_from_slice(odd);
-                    }
+                &mut tape.z
+            }
+        };
+        gemm(
+            isa,
+            Trans::N,
+            Trans::T,
+            rows,
+            n,
+            w,
+            &tape.col,
+            w,
+            &tape.w,
+            w,
+            out,
+            n,
+            false,
+        );
+        if let Kind::Up2 = self.kind {
+            let wins = t + 1;
+            for bi in 0..b {
+                for m in 0..t {
+                    let even = &tape.z[(bi * wins + m) * n..(bi * wins + m) * n + co];
+                    let odd = &tape.z[(bi * wins + m + 1) * n + co..(bi * wins + m + 2) * n];
+                    let y0 = (bi * to + 2 * m) * co;
+                    y[y0..y0 + co].copy_from_slice(even);
+                    y[y0 + co..y0 + 2 * co].copy_from_slice(odd);
                 }
-                if let Some(bias) = bias {
-                    for r in y[..b * to * co].chunks_exact_mut(co) {
-                        r.iter_mut().zip(bias).for_each(|(y, b)| *y += b);
-                    }
-                }
+            }
+        }
+        if let Some(bias) = bias {
+            for r in y[..b * to * co].chunks_exact_mut(co) {
+                r.iter_mut().zip(bias).for_each(|(y, b)| *y += b);
             }
         }
     }

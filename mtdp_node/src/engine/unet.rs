@@ -505,6 +505,15 @@ impl UnetNet {
         self.dims.step_dim + self.dims.global_cond_dim
     }
 
+    /// MUDP's observation tokens in its memory (none without a global condition).
+    fn obs_tokens(&self) -> usize {
+        if self.dims.global_cond_dim > 0 {
+            self.dims.n_obs_steps
+        } else {
+            0
+        }
+    }
+
     /// The horizon of a batch, from the sample's length.
     fn horizon(&self, inp: &Input) -> Result<usize> {
         let d = self.dims;
@@ -730,11 +739,7 @@ impl UnetNet {
         let (isa, p, b) = (ctx.isa, ctx.p, ctx.b);
         let d = self.dims;
         let (c, dsed, cw) = (m.c, d.step_dim, self.cond_width());
-        let to = if d.global_cond_dim > 0 {
-            d.n_obs_steps
-        } else {
-            0
-        };
+        let to = self.obs_tokens();
         let s = 1 + to;
         mt.pe = crate::model::mudp::position_code_values(t, c);
         for r in x.chunks_exact_mut(t * c) {
@@ -1007,11 +1012,7 @@ impl UnetNet {
         let (isa, p, b) = (ctx.isa, ctx.p, ctx.b);
         let d = self.dims;
         let (c, dsed, cw) = (m.c, d.step_dim, self.cond_width());
-        let to = if d.global_cond_dim > 0 {
-            d.n_obs_steps
-        } else {
-            0
-        };
+        let to = self.obs_tokens();
         let sm = 1 + to;
         let mut dmemory = std::mem::take(&mut s.dmemory);
         dmemory.clear();
