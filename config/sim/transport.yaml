@@ -1,23 +1,6 @@
-# robosuite TwoArmTransport, 2x Panda (opposed), OSC_POSE delta (14-d); cameras shouldercamera0/1, robot0/1_eye_in_hand 84x84
+# robosuite TwoArmTransport, 2x Panda (opposed), OSC_POSE delta (14-d).
+# Read by `python -m sim_bridge_py ... --task transport` when no --config is given. The defaults (topics, QoS,
+# episode length, cameras, render size, seeds) are in sim_bridge_py/src/sim_bridge_py/config.py; set here
+# only what should differ (the keys: that module's docstring; `python -m sim_bridge_py show-config --task
+# transport` prints the effective configuration). Unknown keys and values of the wrong type are refused.
 task: transport
-control_rate_hz: 20
-max_steps: 700
-env:
-  cameras: [shouldercamera0, shouldercamera1, robot0_eye_in_hand, robot1_eye_in_hand]
-  image_size: 84
-  object_state: false
-topics:   # relative names resolve under run --namespace (and ~ under --node-name)
-  image: "{camera}/image_raw"       # one topic per camera, sensor_msgs/Image rgb8
-  state: joint_states                # sensor_msgs/JointState, named positions
-  action_chunk: "~/action_chunk"   # trajectory_msgs/JointTrajectory in
-  reset_service: "~/reset"          # std_srvs/Trigger, called before each episode
-  clock: /clock                      # rosgraph_msgs/Clock, only with --sim-time
-qos:
-  publish: {reliable: true, depth: 5}         # reliable writers match any reader
-  action_chunk: {reliable: false, depth: 10}  # best-effort reader matches any writer
-reset_timeout_s: 2.0
-eval:
-  n_episodes: 50
-  start_seed: 100000
-collect:
-  start_seed: 0

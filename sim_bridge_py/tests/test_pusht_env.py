@@ -28,13 +28,13 @@ def test_pusht_builds_resets_renders_steps():
 
 
 def test_same_seed_same_episode():
-    e1, e2 = PushTSim(images=False), PushTSim(images=False)
+    e1, e2 = make_env(load_config("pusht"), images=False), make_env(load_config("pusht"), images=False)
     assert np.allclose(e1.reset(100007).state, e2.reset(100007).state)
     assert not np.allclose(e1.reset(100008).state, e2.reset(100007).state)
 
 
 def test_keypoints_follow_block_pose_like_diffusion_policy():
-    env = PushTSim(images=False)
+    env = make_env(load_config("pusht"), images=False)
     env.reset(100003)
     kps_local = block_local_keypoints()
     assert kps_local.shape == (9, 2)
@@ -48,7 +48,7 @@ def test_keypoints_follow_block_pose_like_diffusion_policy():
 
 
 def test_validate_action_bounds():
-    env = PushTSim(images=False)
+    env = make_env(load_config("pusht"), images=False)
     assert env.validate_action(np.array([10.0, 500.0])) is None
     assert "bounds" in env.validate_action(np.array([-5.0, 10.0]))
     assert "NaN" in env.validate_action(np.array([np.nan, 10.0]))

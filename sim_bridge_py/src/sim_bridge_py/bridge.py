@@ -11,10 +11,11 @@ from typing import IO, Any, Protocol
 
 import numpy as np
 
+from .arrays import FloatArray, ImageArray
 from .chunk import ChunkExecutor
 from .config import TaskConfig
 from .envs.base import Observation, SimEnv
-from .transport.base import ImageData, JointStateData, QosSpec, Transport
+from .transport.base import ImageData, JointStateData, Transport
 
 log = logging.getLogger("sim_bridge")
 
@@ -24,7 +25,7 @@ class Policy(Protocol):
 
     def begin_episode(self, env: SimEnv, seed: int, episode: int) -> None: ...
 
-    def act(self, env: SimEnv, obs: Observation, stamp_ns: int) -> np.ndarray | None:
+    def act(self, env: SimEnv, obs: Observation, stamp_ns: int) -> FloatArray | None:
         """The action for this control step, or None to hold still."""
         ...
 
@@ -39,7 +40,7 @@ class ZeroPolicy:
     def begin_episode(self, env: SimEnv, seed: int, episode: int) -> None:
         pass
 
-    def act(self, env: SimEnv, obs: Observation, stamp_ns: int) -> np.ndarray | None:
+    def act(self, env: SimEnv, obs: Observation, stamp_ns: int) -> FloatArray | None:
         return None
 
     def end_episode(self) -> dict[str, Any]:
@@ -86,14 +87,13 @@ class NodePolicy:
         self.lockstep_from_step = lockstep_from_step
         self.step = 0
         self.lockstep_timeouts = 0
-        q = cfg.data["qos"]
-        pub_qos = QosSpec(**q["publish"])
-        topics = cfg.topics
+        pub_qos = cfg.qos.publish
+        topics = cfg.ros_topics
         self.image_pubs = {c: transport.publisher(cfg.image_topic(c), "image", pub_qos) for c in env.camera_names}
-        self.state_pub = transport.publisher(topics["state"], "joint_state", pub_qos)
-        self.clock_pub = transport.publisher(topics["clock"], "clock", pub_qos) if clock.sim_time else None
-        self.chunk_sub = transport.subscription(topics["action_chunk"], "trajectory", QosSpec(**q["action_chunk"]))
-        self.reset_client = transport.trigger_client(topics["reset_service"]) if reset_service else None
+        self.state_pub = transport.publisher(topics.state, "joint_state", pub_qos)
+        self.clock_pub = transport.publisher(topics.clock, "clock", pub_qos) if clock.sim_time else None
+        self.chunk_sub = transport.subscription(topics.action_chunk, "trajectory", cfg.qos.action_chunk)
+        self.reset_client = transport.trigger_client(topics.reset_service) if reset_service else None
         self.executor = ChunkExecutor(env.action_names, env.validate_action, period_ns=clock.period_ns, logger=log)
         self.reset_results: list[str] = []
         self.min_stamp_ns = 0
@@ -102,11 +102,11 @@ class NodePolicy:
     def call_reset(self) -> str:
         if self.reset_client is None:
             return "disabled"
-        timeout = float(self.cfg.data.get("reset_timeout_s", 2.0))
+        timeout = self.cfg.reset_timeout_s
         res = self.reset_client.call(timeout)
         if res is None:
             log.warning("reset service %s: no reply within %.1fs (node not running?)",
-                        self.cfg.topics["reset_service"], timeout)
+                        self.cfg.ros_topics.reset_service, timeout)
             return "no_reply"
         if not res.success:
             log.warning("reset service answered success=false: %s", res.message)
@@ -144,7 +144,7 @@ class NodePolicy:
                 continue
             self.executor.submit(msg)
 
-    def act(self, env: SimEnv, obs: Observation, stamp_ns: int) -> np.ndarray | None:
+    def act(self, env: SimEnv, obs: Observation, stamp_ns: int) -> FloatArray | None:
         self.publish(env, obs, stamp_ns)
         self._drain()
         wait = self.lockstep_timeout_s > 0 and self.step >= self.lockstep_from_step
@@ -220,7 +220,7 @@ def run_episode(
     max_steps: int,
     clock: Clock | None = None,
     pace: float = 0.0,
-    frames: list[np.ndarray] | None = None,
+    frames: list[ImageArray] | None = None,
     recorder: Any = None,
     trace: StepTrace | None = None,
 ) -> EpisodeResult:
@@ -324,17 +324,18 @@ def write_results(path: Path, task: str, policy: str, results: list[EpisodeResul
     path.write_text(json.dumps(payload, indent=2))
 
 
-def write_video(path: Path, frames: list[np.ndarray], fps: float) -> Path:
+def write_video(path: Path, frames: list[ImageArray], fps: float) -> Path:
     import imageio.v2 as imageio
 
     path.parent.mkdir(parents=True, exist_ok=True)
     stack = np.stack(frames).astype(np.uint8)
     if path.suffix == ".mp4":
         try:
-            imageio.mimsave(str(path), stack, fps=fps, macro_block_size=1)
+            # imageio's stubs ask for a list of frames; it takes a (T, H, W, 3) array as well
+            imageio.mimsave(str(path), stack, fps=fps, macro_block_size=1)  # type: ignore[call-overload]
             return path
         except Exception as e:  # noqa: BLE001 - no ffmpeg backend: fall back to GIF
             log.warning("mp4 writing failed (%s); writing a GIF instead", e)
             path = path.with_suffix(".gif")
-    imageio.mimsave(str(path), stack, duration=1.0 / fps, loop=0)
+    imageio.mimsave(str(path), stack, duration=1.0 / fps, loop=0)  # type: ignore[call-overload]  # as above
     return path

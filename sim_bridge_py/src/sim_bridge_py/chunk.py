@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .arrays import FloatArray, IntArray
 from .transport.base import TrajectoryData
 
 log = logging.getLogger(__name__)
@@ -23,8 +24,8 @@ log = logging.getLogger(__name__)
 @dataclass
 class _Chunk:
     stamp_ns: int
-    times_ns: np.ndarray  # absolute due times (T,)
-    actions: np.ndarray  # (T, D) in the executor's action order
+    times_ns: IntArray  # absolute due times (T,)
+    actions: FloatArray  # (T, D) in the executor's action order
     frame_id: str = ""
 
 
@@ -42,7 +43,7 @@ class ChunkExecutor:
     def __init__(
         self,
         action_names: list[str],
-        validate_action: Callable[[np.ndarray], str | None],
+        validate_action: Callable[[FloatArray], str | None],
         period_ns: int,
         tolerance_ns: int | None = None,
         logger: logging.Logger | None = None,
@@ -63,7 +64,7 @@ class ChunkExecutor:
         self._pending = []
         self.last_executed = None
 
-    def check(self, msg: TrajectoryData) -> tuple[np.ndarray | None, str | None]:
+    def check(self, msg: TrajectoryData) -> tuple[FloatArray | None, str | None]:
         """(actions in executor order, None) or (None, rejection reason)."""
         names = list(msg.joint_names)
         if sorted(names) != sorted(self.action_names) or len(set(names)) != len(names):
@@ -104,7 +105,7 @@ class ChunkExecutor:
         self._pending.append(_Chunk(msg.stamp_ns, msg.point_times_ns(), actions, msg.frame_id))
         return None
 
-    def action_at(self, now_ns: int) -> np.ndarray | None:
+    def action_at(self, now_ns: int) -> FloatArray | None:
         """The action due at `now_ns`, or None (no chunk, chunk exhausted): hold still."""
         due = [c for c in self._pending if c.times_ns[0] <= now_ns + self.tolerance_ns]
         if due:
@@ -120,7 +121,8 @@ class ChunkExecutor:
             return None
         self.stats.executed_points += 1
         self.last_executed = (cur.stamp_ns, cur.frame_id)
-        return cur.actions[int(idx[0])].copy()
+        action: FloatArray = cur.actions[int(idx[0])].copy()
+        return action
 
     def has_action_at(self, now_ns: int) -> bool:
         chunks = list(self._pending) + ([self._current] if self._current else [])

@@ -1,4 +1,4 @@
-"""Command line: `python -m sim_bridge_py {run,expert-eval,collect,call-reset,listen}`."""
+"""Command line: `python -m sim_bridge_py {run,expert-eval,collect,show-config,call-reset,listen}`."""
 
 from __future__ import annotations
 
@@ -9,11 +9,14 @@ import signal
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 
+from .arrays import ImageArray
 from .bridge import (
     Clock,
     NodePolicy,
@@ -25,7 +28,8 @@ from .bridge import (
     write_results,
     write_video,
 )
-from .config import TASK_NAMES, TaskConfig, load_config, make_env
+from .config import TASK_NAMES, ConfigError, RosNames, TaskConfig, load_config, make_env
+from .envs.base import SimEnv
 
 log = logging.getLogger("sim_bridge")
 
@@ -60,16 +64,58 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("-v", "--verbose", action="store_true")
 
 
-def _evaluate(args: argparse.Namespace, cfg: TaskConfig, policy: Policy, env: Any, clock: Clock | None,
+@dataclass(frozen=True)
+class EvalOptions:
+    """The evaluation flags of `run` and `expert-eval` (their defaults are the parser's)."""
+
+    episodes: int | None  # None: the config's eval.n_episodes
+    seed: int | None  # None: the config's eval.start_seed
+    max_steps: int | None  # None (or 0): the config's max_steps
+    out: Path | None
+    video: str | None  # episodes to record: comma list or 'all'
+    video_format: str
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> EvalOptions:
+        return cls(episodes=args.episodes, seed=args.seed, max_steps=args.max_steps,
+                   out=Path(args.out) if args.out else None, video=args.video, video_format=args.video_format)
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """The flags of `run` beyond the evaluation ones."""
+
+    policy: str  # node | zero
+    transport: str  # auto | cyclone | rclpy
+    sim_time: bool
+    speed: float
+    lockstep_timeout: float
+    lockstep: bool
+    obs_steps: int
+    wait_for_node: float
+    no_reset: bool
+    trace: Path | None
+    names: RosNames
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> RunOptions:
+        return cls(policy=args.policy, transport=args.transport, sim_time=args.sim_time, speed=args.speed,
+                   lockstep_timeout=args.lockstep_timeout, lockstep=args.lockstep, obs_steps=args.obs_steps,
+                   wait_for_node=args.wait_for_node, no_reset=args.no_reset,
+                   trace=Path(args.trace) if args.trace else None,
+                   names=RosNames(namespace=args.namespace, node_name=args.node_name))
+
+
+def _evaluate(opts: EvalOptions, cfg: TaskConfig, policy: Policy, env: SimEnv, clock: Clock | None,
               pace: float, meta: dict[str, Any], trace: StepTrace | None = None) -> int:
-    n = args.episodes if args.episodes is not None else int(cfg.data["eval"]["n_episodes"])
-    start = args.seed if args.seed is not None else int(cfg.data["eval"]["start_seed"])
-    max_steps = args.max_steps or cfg.max_steps
-    video_eps = _parse_episode_list(args.video, n)
-    out = Path(args.out) if args.out else None
+    n = opts.episodes if opts.episodes is not None else cfg.eval.n_episodes
+    start = opts.seed if opts.seed is not None else cfg.eval.start_seed
+    max_steps = opts.max_steps or cfg.max_steps
+    video_eps = _parse_episode_list(opts.video, n)
+    out = opts.out
     results = []
     for ep in range(n):
-        frames: list[np.ndarray] | None = [] if ep in video_eps else None
+        frames: list[ImageArray] | None = [] if ep in video_eps else None
         r = run_episode(env, policy, seed=start + ep, episode=ep, max_steps=max_steps, clock=clock, pace=pace,
                         frames=frames, trace=trace)
         results.append(r)
@@ -77,50 +123,53 @@ def _evaluate(args: argparse.Namespace, cfg: TaskConfig, policy: Policy, env: An
         log.info("episode %d seed %d: success=%s steps=%d max_reward=%.3f%s held=%d (%.1fs)", ep, r.seed,
                  r.success, r.steps, r.max_reward, cov, r.held_steps, r.wall_s)
         if frames and out is not None:
-            path = write_video(out / f"{cfg.task}_{policy.name}_ep{ep:03d}_seed{r.seed}.{args.video_format}",
-                               frames, fps=cfg.control_rate_hz)
+            path = write_video(out / f"{cfg.task}_{policy.name}_ep{ep:03d}_seed{r.seed}.{opts.video_format}",
+                               frames, fps=env.control_rate_hz)
             log.info("wrote %s", path)
     print(format_table(cfg.task, policy.name, results))
     if out is not None:
-        meta = dict(meta, max_steps=max_steps, start_seed=start, control_rate_hz=cfg.control_rate_hz)
+        meta = dict(meta, max_steps=max_steps, start_seed=start, control_rate_hz=env.control_rate_hz)
         write_results(out / f"{cfg.task}_{policy.name}_results.json", cfg.task, policy.name, results, meta)
         log.info("wrote %s", out / f"{cfg.task}_{policy.name}_results.json")
     return 0
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    cfg = load_config(args.task, args.config, namespace=args.namespace, node_name=args.node_name)
-    if args.policy == "zero":
-        env = make_env(cfg, images=args.video is not None or cfg.task == "pusht")
-        zero_trace = StepTrace(Path(args.trace)) if args.trace else None
+    opts, run = EvalOptions.from_args(args), RunOptions.from_args(args)
+    cfg = load_config(args.task, args.config, names=run.names)
+    if run.policy == "zero":
+        env = make_env(cfg, images=opts.video is not None or cfg.task == "pusht")
+        zero_trace = StepTrace(run.trace) if run.trace else None
         try:
-            return _evaluate(args, cfg, ZeroPolicy(), env, None, pace=0.0, meta={"transport": None}, trace=zero_trace)
+            return _evaluate(opts, cfg, ZeroPolicy(), env, None, pace=0.0, meta={"transport": None},
+                             trace=zero_trace)
         finally:
             if zero_trace is not None:
                 zero_trace.close()
     from .transport import make_transport
 
     env = make_env(cfg, images=True)
-    transport = make_transport(args.transport)
-    period_ns = int(round(1e9 / cfg.control_rate_hz))
-    sim_time, pace, timeout = args.sim_time, args.speed, args.lockstep_timeout
-    if args.lockstep:
+    transport = make_transport(run.transport)
+    period_ns = int(round(1e9 / env.control_rate_hz))
+    sim_time, pace, timeout = run.sim_time, run.speed, run.lockstep_timeout
+    if run.lockstep:
         # simulated time on /clock, no pacing, and wait for the chunk of every step
         sim_time, pace, timeout = True, 0.0, timeout if timeout > 0 else 5.0
     clock = Clock(sim_time=sim_time, period_ns=period_ns)
     policy = NodePolicy(transport, cfg, env, clock, lockstep_timeout_s=timeout,
-                        reset_service=not args.no_reset, lockstep_from_step=max(args.obs_steps - 1, 0))
+                        reset_service=not run.no_reset, lockstep_from_step=max(run.obs_steps - 1, 0))
+    topics = cfg.ros_topics
     log.info("transport %s; publishing %s + %s, listening on %s", transport.name,
-             [cfg.image_topic(c) for c in env.camera_names], cfg.topics["state"], cfg.topics["action_chunk"])
-    if args.wait_for_node > 0:
-        deadline = time.monotonic() + args.wait_for_node
+             [cfg.image_topic(c) for c in env.camera_names], topics.state, topics.action_chunk)
+    if run.wait_for_node > 0:
+        deadline = time.monotonic() + run.wait_for_node
         while time.monotonic() < deadline and policy.chunk_sub.matched_count() == 0:
             time.sleep(0.05)
         log.info("action chunk writers matched: %d", policy.chunk_sub.matched_count())
-    trace = StepTrace(Path(args.trace)) if args.trace else None
+    trace = StepTrace(run.trace) if run.trace else None
     try:
-        return _evaluate(args, cfg, policy, env, clock, pace=pace,
-                         meta={"transport": transport.name, "sim_time": sim_time, "lockstep": args.lockstep},
+        return _evaluate(opts, cfg, policy, env, clock, pace=pace,
+                         meta={"transport": transport.name, "sim_time": sim_time, "lockstep": run.lockstep},
                          trace=trace)
     finally:
         if trace is not None:
@@ -131,21 +180,29 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_expert_eval(args: argparse.Namespace) -> int:
     from .experts import make_expert
 
+    opts = EvalOptions.from_args(args)
     cfg = load_config(args.task, args.config)
-    env = make_env(cfg, images=args.video is not None)
+    env = make_env(cfg, images=opts.video is not None)
     expert = make_expert(cfg.task)
-    return _evaluate(args, cfg, expert, env, None, pace=0.0, meta={"expert": expert.name})
+    return _evaluate(opts, cfg, expert, env, None, pace=0.0, meta={"expert": expert.name})
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
     from .collect import collect
 
     cfg = load_config(args.task, args.config)
-    start = args.seed if args.seed is not None else int(cfg.data["collect"]["start_seed"])
+    start = args.seed if args.seed is not None else cfg.collect.start_seed
     stats = collect(cfg, n_episodes=args.episodes, out=Path(args.out), start_seed=start,
                     max_attempts=args.max_attempts, max_steps=args.max_steps, images=not args.no_images)
     print(json.dumps(stats, indent=2))
     return 0 if stats["kept"] >= args.episodes else 1
+
+
+def cmd_show_config(args: argparse.Namespace) -> int:
+    """Print the effective configuration of a task (defaults, then the file) as YAML."""
+    cfg = load_config(args.task, args.config)
+    print(yaml.safe_dump(cfg.to_dict(), sort_keys=False, default_flow_style=None), end="")
+    return 0
 
 
 def cmd_call_reset(args: argparse.Namespace) -> int:
@@ -234,6 +291,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(func=cmd_collect)
 
+    p = sp.add_parser("show-config", help="print the effective configuration of a task (YAML)")
+    p.add_argument("--task", required=True, choices=TASK_NAMES)
+    p.add_argument("--config", help="task YAML (default: config/sim/<task>.yaml when present)")
+    p.add_argument("-v", "--verbose", action="store_true")
+    p.set_defaults(func=cmd_show_config)
+
     p = sp.add_parser("call-reset", help="call a std_srvs/Trigger service once (diagnostics)")
     p.add_argument("--service", default="/mtdp_node/reset")
     p.add_argument("--timeout", type=float, default=5.0)
@@ -262,7 +325,7 @@ def main(argv: list[str] | None = None) -> int:
     previous = signal.signal(signal.SIGTERM, _on_sigterm) if in_main else None
     try:
         return int(args.func(args))
-    except NotImplementedError as e:
+    except (NotImplementedError, ConfigError) as e:
         log.error("%s", e)
         return 2
     except Terminated as e:

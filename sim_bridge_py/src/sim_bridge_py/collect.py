@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from .arrays import AnyArray, FloatArray
 from .bridge import run_episode
 from .config import TaskConfig, make_env
 from .envs.base import Observation, SimEnv
@@ -31,7 +32,7 @@ class EpisodeBuffer:
     """Collects per-step arrays of one episode; `record` is called before each env.step."""
 
     def __init__(self) -> None:
-        self.steps: list[dict[str, np.ndarray]] = []
+        self.steps: list[dict[str, AnyArray]] = []
         self.rewards: list[float] = []
         self.seed = 0
 
@@ -39,8 +40,8 @@ class EpisodeBuffer:
         self.steps = []
         self.seed = seed
 
-    def record(self, env: SimEnv, obs: Observation, action: np.ndarray) -> None:
-        item: dict[str, np.ndarray] = {"action": np.asarray(action, dtype=np.float64).copy()}
+    def record(self, env: SimEnv, obs: Observation, action: FloatArray) -> None:
+        item: dict[str, AnyArray] = {"action": np.asarray(action, dtype=np.float64).copy()}
         for k, v in obs.raw.items():
             item["obs/" + k] = np.asarray(v).copy()
         for k, v in obs.images.items():
@@ -53,7 +54,7 @@ class EpisodeBuffer:
     def end(self, success: bool) -> None:
         self.success = success
 
-    def stacked(self, key: str) -> np.ndarray:
+    def stacked(self, key: str) -> FloatArray:
         return np.stack([s[key] for s in self.steps])
 
 

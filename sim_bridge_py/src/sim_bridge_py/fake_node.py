@@ -58,10 +58,10 @@ def main(argv: list[str] | None = None) -> int:
     while time.monotonic() < t_end:
         server.spin_once(0.0)
         for cam, sub in img_subs.items():
-            for m in sub.take():
+            for im in sub.take():
                 report["images"][cam].append(
-                    {"stamp_ns": m.stamp_ns, "shape": list(m.image.shape), "encoding": m.encoding,
-                     "frame_id": m.frame_id, "mean": float(np.mean(m.image))})
+                    {"stamp_ns": im.stamp_ns, "shape": list(im.image.shape), "encoding": im.encoding,
+                     "frame_id": im.frame_id, "mean": float(np.mean(im.image))})
         for m in state_sub.take():
             report["states"].append({"stamp_ns": m.stamp_ns, "names": m.names, "position": m.position.tolist()})
             for entry in script:

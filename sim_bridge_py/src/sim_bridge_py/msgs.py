@@ -41,16 +41,16 @@ class Image(IdlStruct, typename="sensor_msgs::msg::dds_::Image_"):
     encoding: str = ""
     is_bigendian: uint8 = 0
     step: uint32 = 0
-    data: sequence[uint8] = b""  # type: ignore[assignment]  # bytes on the fast path, see below
+    data: sequence[uint8] = b""  # bytes on the fast path, see below
 
 
-def _use_bytes_for(cls: type, *fields: str) -> None:
+def _use_bytes_for(cls: type[IdlStruct], *fields: str) -> None:
     """Serialise `sequence<uint8>` members from/to `bytes` in one copy.
 
     The type object (XTypes) still says `sequence<uint8>`; only the Python (de)serialiser of the member is
     swapped for Cyclone's `BytesMachine`, whose wire format (uint32 length + raw bytes) is the same.
     """
-    idl = cls.__idl__  # type: ignore[attr-defined]
+    idl = cls.__idl__
     idl.populate()
     for machine in (idl.v1_machine, idl.v2_machine):
         assert isinstance(machine, StructMachine), type(machine)

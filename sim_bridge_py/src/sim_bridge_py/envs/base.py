@@ -7,12 +7,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..arrays import AnyArray, FloatArray, ImageArray
+
 
 @dataclass
 class Observation:
-    images: dict[str, np.ndarray]  # camera name -> (H, W, 3) uint8, upright
-    state: np.ndarray  # low-dim vector, one value per `SimEnv.state_names` entry
-    raw: dict[str, np.ndarray] = field(default_factory=dict)  # extra arrays for datasets (per-key obs)
+    images: dict[str, ImageArray]  # camera name -> (H, W, 3) uint8, upright
+    state: FloatArray  # low-dim vector, one value per `SimEnv.state_names` entry
+    raw: dict[str, AnyArray] = field(default_factory=dict)  # extra arrays for datasets (per-key obs)
 
 
 @dataclass
@@ -24,35 +26,35 @@ class StepResult:
 
 
 class SimEnv(abc.ABC):
-    task: str = ""
-    control_rate_hz: float = 10.0
-    max_steps: int = 300
+    task: str
+    control_rate_hz: float  # the simulator's control rate (one `step` per period)
+    max_steps: int
     camera_names: list[str]
     image_size: int  # every camera renders image_size x image_size rgb8
     state_names: list[str]
     action_names: list[str]
-    action_low: np.ndarray
-    action_high: np.ndarray
+    action_low: FloatArray
+    action_high: FloatArray
 
     @abc.abstractmethod
     def reset(self, seed: int) -> Observation: ...
 
     @abc.abstractmethod
-    def step(self, action: np.ndarray) -> StepResult: ...
+    def step(self, action: FloatArray) -> StepResult: ...
 
     @abc.abstractmethod
-    def hold_action(self) -> np.ndarray:
+    def hold_action(self) -> FloatArray:
         """The action that keeps the robot where it is now."""
 
     @abc.abstractmethod
-    def render_frame(self) -> np.ndarray:
+    def render_frame(self) -> ImageArray:
         """An RGB frame for rollout videos."""
 
     @property
     def action_dim(self) -> int:
         return len(self.action_names)
 
-    def validate_action(self, action: np.ndarray) -> str | None:
+    def validate_action(self, action: FloatArray) -> str | None:
         """Reason why `action` cannot be executed, or None."""
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (self.action_dim,):

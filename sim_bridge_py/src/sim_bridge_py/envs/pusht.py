@@ -15,9 +15,11 @@ from __future__ import annotations
 
 import functools
 import os
+from typing import Any
 
 import numpy as np
 
+from ..arrays import FloatArray, ImageArray
 from .base import Observation, SimEnv, StepResult
 
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
@@ -27,7 +29,7 @@ GOAL_POSE = np.array([256.0, 256.0, np.pi / 4])
 SUCCESS_COVERAGE = 0.95
 
 
-def _farthest_point_sampling(points: np.ndarray, n_points: int, init_idx: int) -> np.ndarray:
+def _farthest_point_sampling(points: FloatArray, n_points: int, init_idx: int) -> FloatArray:
     chosen = [points[init_idx]]
     min_d = np.linalg.norm(points - chosen[0], axis=1)
     for _ in range(n_points - 1):
@@ -38,7 +40,7 @@ def _farthest_point_sampling(points: np.ndarray, n_points: int, init_idx: int) -
 
 
 @functools.lru_cache(maxsize=1)
-def block_local_keypoints(n_kps: int = N_KEYPOINTS, seed: int = 0) -> np.ndarray:
+def block_local_keypoints(n_kps: int = N_KEYPOINTS, seed: int = 0) -> FloatArray:
     """(n_kps, 2) keypoints of the T in the block's local frame (see module docstring)."""
     import pygame
     import pymunk
@@ -63,13 +65,14 @@ def block_local_keypoints(n_kps: int = N_KEYPOINTS, seed: int = 0) -> np.ndarray
     return kps.astype(np.float64)
 
 
-def keypoints_global(block_pose: np.ndarray, local_kps: np.ndarray | None = None) -> np.ndarray:
+def keypoints_global(block_pose: FloatArray, local_kps: FloatArray | None = None) -> FloatArray:
     """Block keypoints (N, 2) in world coordinates for pose (x, y, angle)."""
     kps = block_local_keypoints() if local_kps is None else local_kps
     x, y, a = block_pose
     c, s = np.cos(a), np.sin(a)
     rot = np.array([[c, -s], [s, c]])
-    return kps @ rot.T + np.array([x, y])
+    world: FloatArray = kps @ rot.T + np.array([x, y])
+    return world
 
 
 class PushTSim(SimEnv):
@@ -78,7 +81,7 @@ class PushTSim(SimEnv):
     task = "pusht"
     control_rate_hz = 10.0
 
-    def __init__(self, max_steps: int = 300, render_size: int = 96, camera: str = "top", images: bool = True) -> None:
+    def __init__(self, *, max_steps: int, render_size: int, camera: str, images: bool = True) -> None:
         from gym_pusht.envs.pusht import PushTEnv
 
         self.max_steps = max_steps
@@ -98,22 +101,22 @@ class PushTSim(SimEnv):
 
     # -- privileged accessors (experts, datasets) --
     @property
-    def gym_env(self):  # noqa: ANN201 - gym-pusht is untyped
+    def gym_env(self) -> Any:  # gym-pusht is untyped
         return self._env
 
-    def agent_pos(self) -> np.ndarray:
+    def agent_pos(self) -> FloatArray:
         return np.array(self._env.agent.position, dtype=np.float64)
 
-    def block_pose(self) -> np.ndarray:
+    def block_pose(self) -> FloatArray:
         b = self._env.block
         return np.array([b.position.x, b.position.y, b.angle], dtype=np.float64)
 
-    def state5(self) -> np.ndarray:
+    def state5(self) -> FloatArray:
         """diffusion_policy's `state`: agent_x, agent_y, block_x, block_y, block_angle (mod 2 pi)."""
         p = self.block_pose()
         return np.array([*self.agent_pos(), p[0], p[1], p[2] % (2 * np.pi)], dtype=np.float64)
 
-    def keypoints(self) -> np.ndarray:
+    def keypoints(self) -> FloatArray:
         return keypoints_global(self.block_pose(), self._local_kps)
 
     def coverage(self) -> float:
@@ -135,12 +138,12 @@ class PushTSim(SimEnv):
         self.last_coverage = self.coverage()
         return self._obs()
 
-    def reset_to_state(self, state5: np.ndarray) -> Observation:
+    def reset_to_state(self, state5: FloatArray) -> Observation:
         self._env.reset(options={"reset_to_state": np.asarray(state5, dtype=np.float64)})
         self.last_coverage = self.coverage()
         return self._obs()
 
-    def step(self, action: np.ndarray) -> StepResult:
+    def step(self, action: FloatArray) -> StepResult:
         a = np.clip(np.asarray(action, dtype=np.float64), self.action_low, self.action_high)
         _, reward, terminated, _, info = self._env.step(a)
         self.last_coverage = float(info["coverage"])
@@ -151,10 +154,10 @@ class PushTSim(SimEnv):
             info={"coverage": self.last_coverage},
         )
 
-    def hold_action(self) -> np.ndarray:
+    def hold_action(self) -> FloatArray:
         return self.agent_pos()
 
-    def render_frame(self) -> np.ndarray:
+    def render_frame(self) -> ImageArray:
         env = self._env
         return np.asarray(env._get_img(env._draw(), width=256, height=256, render_action=True))
 

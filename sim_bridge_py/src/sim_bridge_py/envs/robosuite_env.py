@@ -10,27 +10,27 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
+from ..arrays import AnyArray, FloatArray, ImageArray
 from .base import Observation, SimEnv, StepResult
 
 log = logging.getLogger(__name__)
 
+# The simulator side of each task; cameras, image size and episode length come from the task's
+# configuration (`config.TASK_DEFAULTS`).
 TASKS: dict[str, dict[str, Any]] = {
-    "lift": {"env_name": "Lift", "robots": ["Panda"], "cameras": ["agentview", "robot0_eye_in_hand"], "size": 84,
-             "max_steps": 400},
-    "can": {"env_name": "PickPlaceCan", "robots": ["Panda"], "cameras": ["agentview", "robot0_eye_in_hand"],
-            "size": 84, "max_steps": 400},
-    "square": {"env_name": "NutAssemblySquare", "robots": ["Panda"], "cameras": ["agentview", "robot0_eye_in_hand"],
-               "size": 84, "max_steps": 400},
-    "tool_hang": {"env_name": "ToolHang", "robots": ["Panda"], "cameras": ["sideview", "robot0_eye_in_hand"],
-                  "size": 240, "max_steps": 700},
-    "transport": {"env_name": "TwoArmTransport", "robots": ["Panda", "Panda"],
-                  "cameras": ["shouldercamera0", "shouldercamera1", "robot0_eye_in_hand", "robot1_eye_in_hand"],
-                  "size": 84, "max_steps": 700, "env_configuration": "opposed"},
+    "lift": {"env_name": "Lift", "robots": ["Panda"]},
+    "can": {"env_name": "PickPlaceCan", "robots": ["Panda"]},
+    "square": {"env_name": "NutAssemblySquare", "robots": ["Panda"]},
+    "tool_hang": {"env_name": "ToolHang", "robots": ["Panda"]},
+    "transport": {"env_name": "TwoArmTransport", "robots": ["Panda", "Panda"], "env_configuration": "opposed"},
 }
+# robomimic's datasets: 20 Hz OSC_POSE control
+CONTROL_FREQ = 20
 
 PROPRIO_KEYS = ("eef_pos", "eef_quat", "gripper_qpos")
 _SUFFIX = {"eef_pos": ["x", "y", "z"], "eef_quat": ["x", "y", "z", "w"], "gripper_qpos": ["0", "1"]}
@@ -52,7 +52,7 @@ def _make_robosuite(spec: dict[str, Any], cameras: list[str], size: int, seed: i
         camera_heights=size,
         camera_widths=size,
         reward_shaping=False,
-        control_freq=20,
+        control_freq=CONTROL_FREQ,
         ignore_done=True,
         hard_reset=False,
         seed=seed,
@@ -63,15 +63,16 @@ def _make_robosuite(spec: dict[str, Any], cameras: list[str], size: int, seed: i
 
 
 class RobosuiteSim(SimEnv):
-    control_rate_hz = 20.0
+    control_rate_hz = float(CONTROL_FREQ)
 
     def __init__(
         self,
         task: str,
-        max_steps: int | None = None,
+        *,
+        max_steps: int,
+        cameras: Sequence[str],
+        image_size: int,
         images: bool = True,
-        cameras: list[str] | None = None,
-        image_size: int | None = None,
         object_state: bool = False,
     ) -> None:
         if task not in TASKS:
@@ -79,9 +80,9 @@ class RobosuiteSim(SimEnv):
         spec = TASKS[task]
         self.task = task
         self.spec = spec
-        self.max_steps = int(max_steps or spec["max_steps"])
-        self.camera_names = list(cameras if cameras is not None else spec["cameras"]) if images else []
-        self.image_size = int(image_size or spec["size"])
+        self.max_steps = int(max_steps)
+        self.camera_names = list(cameras) if images else []
+        self.image_size = int(image_size)
         self.object_state = object_state
         self.n_arms = len(spec["robots"])
         self.env, kwargs = _make_robosuite(spec, self.camera_names, self.image_size, seed=0)
@@ -98,7 +99,7 @@ class RobosuiteSim(SimEnv):
         self.action_low = -np.ones(len(self.action_names))
         self.action_high = np.ones(len(self.action_names))
         self._last_gripper = -np.ones(self.n_arms)
-        self._raw: dict[str, np.ndarray] = {}
+        self._raw: dict[str, AnyArray] = {}
         self._obs_dim_object: int | None = None
 
     def _convert(self, raw: dict[str, Any]) -> Observation:
@@ -111,7 +112,7 @@ class RobosuiteSim(SimEnv):
                 self._obs_dim_object = obj.size
                 self.state_names = self.state_names + [f"object_{i}" for i in range(obj.size)]
             state = np.concatenate([state, obj])
-        rawd: dict[str, np.ndarray] = {}
+        rawd: dict[str, AnyArray] = {}
         for r in range(self.n_arms):
             for k in PROPRIO_KEYS + ("joint_pos", "joint_vel", "gripper_qvel", "eef_vel_lin", "eef_vel_ang"):
                 key = f"robot{r}_{k}"
@@ -133,19 +134,19 @@ class RobosuiteSim(SimEnv):
         self._last_gripper = -np.ones(self.n_arms)
         return self._convert(raw)
 
-    def step(self, action: np.ndarray) -> StepResult:
+    def step(self, action: FloatArray) -> StepResult:
         a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         self._last_gripper = a[6::7].copy()
         raw, reward, _, _ = self.env.step(a)
         success = bool(self.env._check_success())
         return StepResult(obs=self._convert(raw), reward=float(reward), success=success, info={})
 
-    def hold_action(self) -> np.ndarray:
+    def hold_action(self) -> FloatArray:
         a = np.zeros(len(self.action_names))
         a[6::7] = self._last_gripper
         return a
 
-    def render_frame(self) -> np.ndarray:
+    def render_frame(self) -> ImageArray:
         if self.camera_names:
             raw = self._raw
             frames = [np.ascontiguousarray(raw[f"{c}_image"][::-1]) for c in self.camera_names]
@@ -156,7 +157,7 @@ class RobosuiteSim(SimEnv):
         return np.zeros((64, 64, 3), np.uint8)
 
     # privileged accessors for experts
-    def sim_state(self) -> np.ndarray:
+    def sim_state(self) -> FloatArray:
         return np.array(self.env.sim.get_state().flatten())
 
     def check_success(self) -> bool:

@@ -26,6 +26,7 @@ import pymunk
 import shapely.geometry as sg
 from shapely.prepared import prep
 
+from ..arrays import FloatArray
 from ..envs.base import Observation, SimEnv
 from ..envs.pusht import GOAL_POSE, PushTSim
 
@@ -41,31 +42,32 @@ T_AREA = 120 * 30 + 30 * 90
 LO, HI = 24.0, 488.0  # reachable agent centre range (walls at 5 / 506, radius 2, agent radius 15)
 
 
-def transform(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
+def transform(points: FloatArray, pose: FloatArray) -> FloatArray:
     c, s = math.cos(pose[2]), math.sin(pose[2])
-    return points @ np.array([[c, s], [-s, c]]) + pose[:2]
+    moved: FloatArray = points @ np.array([[c, s], [-s, c]]) + pose[:2]
+    return moved
 
 
 GOAL_VERTS = transform(T_OUTLINE, GOAL_POSE)
 _GOAL_GEOM = sg.Polygon(T_BAR @ np.eye(2)).union(sg.Polygon(T_STEM))
 
 
-def pose_cost(pose: np.ndarray) -> float:
+def pose_cost(pose: FloatArray) -> float:
     return float(np.mean(np.linalg.norm(transform(T_OUTLINE, pose) - GOAL_VERTS, axis=1)))
 
 
-def _t_geom(pose: np.ndarray) -> Any:
+def _t_geom(pose: FloatArray) -> Any:
     return sg.MultiPolygon([sg.Polygon(transform(T_BAR, pose)), sg.Polygon(transform(T_STEM, pose))])
 
 
 _GOAL_T = _t_geom(GOAL_POSE)
 
 
-def coverage(pose: np.ndarray) -> float:
+def coverage(pose: FloatArray) -> float:
     return float(_GOAL_T.intersection(_t_geom(pose)).area / _GOAL_T.area)
 
 
-def _outline_contacts(spacing: float) -> list[tuple[np.ndarray, np.ndarray]]:
+def _outline_contacts(spacing: float) -> list[tuple[FloatArray, FloatArray]]:
     """(point, outward normal) samples along the T outline, in the block frame."""
     out = []
     n = len(T_OUTLINE)
@@ -101,7 +103,7 @@ class PushTReplica:
         self.agent = PushTEnv.add_circle(self.space, (256, 400), 15)
         self.block, _ = PushTEnv.add_tee(self.space, (256, 300), 0)
 
-    def set_state(self, agent_pos: np.ndarray, agent_vel: np.ndarray, block_pose: np.ndarray) -> None:
+    def set_state(self, agent_pos: FloatArray, agent_vel: FloatArray, block_pose: FloatArray) -> None:
         self.agent.position = (float(agent_pos[0]), float(agent_pos[1]))
         self.agent.velocity = (float(agent_vel[0]), float(agent_vel[1]))
         # angle first: pymunk rotates about the centre of gravity, which would move `position`
@@ -112,7 +114,7 @@ class PushTReplica:
         self.space.reindex_shapes_for_body(self.block)
         self.space.reindex_shapes_for_body(self.agent)
 
-    def step(self, target: np.ndarray) -> None:
+    def step(self, target: FloatArray) -> None:
         tx, ty = float(target[0]), float(target[1])
         agent = self.agent
         for _ in range(SUBSTEPS):
@@ -121,7 +123,7 @@ class PushTReplica:
             agent.velocity = (vx + (KP * (tx - px) - KV * vx) * DT, vy + (KP * (ty - py) - KV * vy) * DT)
             self.space.step(DT)
 
-    def block_pose(self) -> np.ndarray:
+    def block_pose(self) -> FloatArray:
         b = self.block
         return np.array([b.position.x, b.position.y, b.angle])
 
@@ -129,8 +131,8 @@ class PushTReplica:
 @dataclass
 class _Plan:
     score: float
-    approach: np.ndarray  # pre-push point (world)
-    direction: np.ndarray  # unit push direction (world)
+    approach: FloatArray  # pre-push point (world)
+    direction: FloatArray  # unit push direction (world)
     n_push: int
     step_len: float
     expected_cost: float
@@ -139,7 +141,7 @@ class _Plan:
 class _Hull:
     """Inflated convex hull of the T for routing the agent around the block."""
 
-    def __init__(self, pose: np.ndarray, obstacle_margin: float, route_margin: float) -> None:
+    def __init__(self, pose: FloatArray, obstacle_margin: float, route_margin: float) -> None:
         verts = transform(T_OUTLINE, pose)
         hull = sg.MultiPoint([tuple(v) for v in verts]).convex_hull
         self.obstacle = prep(hull.buffer(obstacle_margin, quad_segs=2))
@@ -147,13 +149,13 @@ class _Hull:
         pts = np.array(ring.coords)[:-1]
         self.nodes = np.clip(pts, LO, HI)
 
-    def outside(self, p: np.ndarray) -> bool:
+    def outside(self, p: FloatArray) -> bool:
         return not self.obstacle.intersects(sg.Point(float(p[0]), float(p[1])))
 
-    def free(self, a: np.ndarray, b: np.ndarray) -> bool:
+    def free(self, a: FloatArray, b: FloatArray) -> bool:
         return not self.obstacle.intersects(sg.LineString([tuple(a), tuple(b)]))
 
-    def route(self, start: np.ndarray, goal: np.ndarray) -> list[np.ndarray]:
+    def route(self, start: FloatArray, goal: FloatArray) -> list[FloatArray]:
         if self.free(start, goal):
             return [goal]
         nodes = [start, goal] + list(self.nodes)
@@ -221,8 +223,8 @@ class PushTExpert:
         self.dwell_steps = dwell_steps
         self.n_verify = n_verify
         self.replica = PushTReplica()
-        self.queue: list[np.ndarray] = []
-        self.last_dir: np.ndarray | None = None
+        self.queue: list[FloatArray] = []
+        self.last_dir: FloatArray | None = None
         self.n_plans = 0
 
     def begin_episode(self, env: SimEnv, seed: int, episode: int) -> None:
@@ -233,7 +235,7 @@ class PushTExpert:
     def end_episode(self) -> dict[str, Any]:
         return {"plans": self.n_plans}
 
-    def act(self, env: SimEnv, obs: Observation | None = None, stamp_ns: int = 0) -> np.ndarray | None:
+    def act(self, env: SimEnv, obs: Observation | None = None, stamp_ns: int = 0) -> FloatArray | None:
         assert isinstance(env, PushTSim)
         if not self.queue:
             self._plan(env)
@@ -242,7 +244,7 @@ class PushTExpert:
         return np.clip(self.queue.pop(0), 0.0, 512.0)
 
     # -- planning --
-    def _simulate(self, agent0: np.ndarray, block: np.ndarray, direction: np.ndarray, step_len: float,
+    def _simulate(self, agent0: FloatArray, block: FloatArray, direction: FloatArray, step_len: float,
                   n_steps: int, fine: bool) -> tuple[int, float, float]:
         """Best prefix (steps, cost, coverage) of a straight push from agent0 along direction."""
         r = self.replica
@@ -300,7 +302,7 @@ class PushTExpert:
         cands.sort(key=lambda p: p.score)
         # re-rank the best few by simulating the full target sequence from the true state
         agent_vel = np.array(env.gym_env.agent.velocity, dtype=np.float64)
-        best_q: list[np.ndarray] | None = None
+        best_q: list[FloatArray] | None = None
         best_score = math.inf
         best_cost = math.inf
         for plan in cands[: self.n_verify]:
@@ -330,8 +332,8 @@ class PushTExpert:
         self.queue = best_q
         self.last_dir = best_plan.direction
 
-    def _targets(self, agent: np.ndarray, plan: _Plan, hull: _Hull) -> list[np.ndarray]:
-        targets: list[np.ndarray] = []
+    def _targets(self, agent: FloatArray, plan: _Plan, hull: _Hull) -> list[FloatArray]:
+        targets: list[FloatArray] = []
         start = agent
         if self.last_dir is not None:
             back = np.clip(agent - self.last_dir * 10.0, LO, HI)

@@ -14,13 +14,14 @@ from typing import Any
 
 import numpy as np
 
+from ..arrays import FloatArray
 from ..envs.base import Observation, SimEnv
 from ..envs.robosuite_env import RobosuiteSim
 
 POS_SCALE, ROT_SCALE = 0.05, 0.5
 
 
-def _quat_wxyz_to_mat(q: np.ndarray) -> np.ndarray:
+def _quat_wxyz_to_mat(q: FloatArray) -> FloatArray:
     w, x, y, z = q
     return np.array([
         [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
@@ -29,12 +30,12 @@ def _quat_wxyz_to_mat(q: np.ndarray) -> np.ndarray:
     ])
 
 
-def _rot_z(a: float) -> np.ndarray:
+def _rot_z(a: float) -> FloatArray:
     c, s = math.cos(a), math.sin(a)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _axis_angle(r: np.ndarray) -> np.ndarray:
+def _axis_angle(r: FloatArray) -> FloatArray:
     """Rotation vector of rotation matrix r."""
     cos = max(-1.0, min(1.0, (np.trace(r) - 1.0) / 2.0))
     angle = math.acos(cos)
@@ -45,11 +46,12 @@ def _axis_angle(r: np.ndarray) -> np.ndarray:
         # near pi: use the diagonal
         axis = np.sqrt(np.maximum((np.diag(r) + 1.0) / 2.0, 0.0))
         axis *= np.sign(v + 1e-12)
-        return axis / max(np.linalg.norm(axis), 1e-9) * angle
+        scaled: FloatArray = axis / max(np.linalg.norm(axis), 1e-9) * angle
+        return scaled
     return v / (2.0 * math.sin(angle)) * angle
 
 
-def _yaw_of(mat: np.ndarray) -> float:
+def _yaw_of(mat: FloatArray) -> float:
     return math.atan2(mat[1, 0], mat[0, 0])
 
 
@@ -73,14 +75,14 @@ class _Arm:
         except Exception:  # noqa: BLE001 - fall back to world-aligned base
             self.base_rot = np.eye(3)
 
-    def pos(self) -> np.ndarray:
+    def pos(self) -> FloatArray:
         return np.array(self.env.env.sim.data.site_xpos[self.site_id])
 
-    def rot(self) -> np.ndarray:
+    def rot(self) -> FloatArray:
         return np.array(self.env.env.sim.data.site_xmat[self.site_id]).reshape(3, 3)
 
-    def descend(self, target_pos: np.ndarray, target_rot: np.ndarray, gripper: float, hold_z: float,
-                xy_tol: float = 0.004, max_speed: float = 0.3) -> np.ndarray:
+    def descend(self, target_pos: FloatArray, target_rot: FloatArray, gripper: float, hold_z: float,
+                xy_tol: float = 0.004, max_speed: float = 0.3) -> FloatArray:
         """Go down only while centred over the target: stay at min(current, hold_z) while off by > xy_tol."""
         pos = self.pos()
         tgt = np.array(target_pos, dtype=np.float64)
@@ -88,11 +90,11 @@ class _Arm:
             tgt[2] = max(min(pos[2], hold_z), tgt[2])
         return self.action(tgt, target_rot, gripper, max_speed=max_speed)
 
-    def rot_err(self, target_rot: np.ndarray) -> float:
+    def rot_err(self, target_rot: FloatArray) -> float:
         return float(np.linalg.norm(_axis_angle(target_rot @ self.rot().T)))
 
-    def action(self, target_pos: np.ndarray, target_rot: np.ndarray, gripper: float, max_speed: float = 0.6,
-               max_rot: float = 0.6) -> np.ndarray:
+    def action(self, target_pos: FloatArray, target_rot: FloatArray, gripper: float, max_speed: float = 0.6,
+               max_rot: float = 0.6) -> FloatArray:
         err = target_pos - self.pos()
         # small integral term: the OSC leaves a few mm of steady-state error (load, posture)
         if np.linalg.norm(err) < 0.02:
@@ -149,28 +151,28 @@ class _StateMachineExpert:
         self.phase += 1
         self.t_phase = -1  # act() increments after step(): the new phase starts at 0
 
-    def body_pos(self, body_id: int) -> np.ndarray:
+    def body_pos(self, body_id: int) -> FloatArray:
         return np.array(self.env.env.sim.data.body_xpos[body_id])
 
-    def body_rot(self, body_id: int) -> np.ndarray:
+    def body_rot(self, body_id: int) -> FloatArray:
         return _quat_wxyz_to_mat(np.array(self.env.env.sim.data.body_xquat[body_id]))
 
-    def grasp_rot(self, yaw: float, symmetry: float) -> np.ndarray:
+    def grasp_rot(self, yaw: float, symmetry: float) -> FloatArray:
         """Gripper-down orientation rotated about world z so that it matches `yaw` modulo `symmetry`."""
         base_yaw = _yaw_of(self.down_rot)
         delta = _wrap(yaw - base_yaw, symmetry)
         return _rot_z(delta) @ self.down_rot
 
-    def act(self, env: SimEnv, obs: Observation | None = None, stamp_ns: int = 0) -> np.ndarray | None:
+    def act(self, env: SimEnv, obs: Observation | None = None, stamp_ns: int = 0) -> FloatArray | None:
         a = self.step()
         self.t_phase += 1
         return np.clip(a, -1.0, 1.0)
 
-    def step(self) -> np.ndarray:
+    def step(self) -> FloatArray:
         raise NotImplementedError
 
     @staticmethod
-    def near(a: np.ndarray, b: np.ndarray, tol: float) -> bool:
+    def near(a: FloatArray, b: FloatArray, tol: float) -> bool:
         return bool(np.linalg.norm(a - b) < tol)
 
 
@@ -180,7 +182,7 @@ class LiftExpert(_StateMachineExpert):
     def setup(self) -> None:
         self.cube_id = self.env.env.cube_body_id
 
-    def step(self) -> np.ndarray:
+    def step(self) -> FloatArray:
         arm = self.arms[0]
         cube = self.body_pos(self.cube_id)
         rot = self.grasp_rot(_yaw_of(self.body_rot(self.cube_id)), math.pi / 2)
@@ -214,7 +216,7 @@ class CanExpert(_StateMachineExpert):
         self.obj_id = e.obj_body_id[obj.name]
         self.target = np.array(e.target_bin_placements[e.object_to_id["can"]])
 
-    def step(self) -> np.ndarray:
+    def step(self) -> FloatArray:
         arm = self.arms[0]
         can = self.body_pos(self.obj_id)
         rot = self.down_rot
@@ -275,10 +277,10 @@ class SquareExpert(_StateMachineExpert):
         self.peg_id = e.peg1_body_id
         self.table_z = float(e.table_offset[2])
 
-    def handle(self) -> np.ndarray:
+    def handle(self) -> FloatArray:
         return np.array(self.env.env.sim.data.site_xpos[self.handle_site])
 
-    def step(self) -> np.ndarray:
+    def step(self) -> FloatArray:
         arm = self.arms[0]
         nut = self.body_pos(self.nut_id)
         nut_rot = self.body_rot(self.nut_id)

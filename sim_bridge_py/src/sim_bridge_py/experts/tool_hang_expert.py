@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from ..arrays import FloatArray
 from .robosuite_experts import _axis_angle, _StateMachineExpert
 
 UP = np.array([0.0, 0.0, 1.0])
@@ -33,12 +34,12 @@ TILT_SLIDE = math.radians(30.0)  # ... and this far while sliding along the bar
 SAFE_Z = 1.17  # above the frame's bar once the frame stands in the stand
 
 
-def _yaw_rot(a: float) -> np.ndarray:
+def _yaw_rot(a: float) -> FloatArray:
     c, s = math.cos(a), math.sin(a)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _down_rot(closing: np.ndarray) -> np.ndarray:
+def _down_rot(closing: FloatArray) -> FloatArray:
     """Gripper pointing down (site z = -world z) with its fingers closing along the horizontal `closing`."""
     z = -UP
     x = closing - np.dot(closing, z) * z
@@ -81,35 +82,35 @@ class ToolHangExpert(_StateMachineExpert):
         return {"final_phase": self.pname, "retries": self.retries}
 
     # state -------------------------------------------------------------------------------------------------
-    def spos(self, name: str) -> np.ndarray:
+    def spos(self, name: str) -> FloatArray:
         return np.array(self.env.env.sim.data.site_xpos[self.site[name]])
 
-    def gpos(self, gid: int) -> np.ndarray:
+    def gpos(self, gid: int) -> FloatArray:
         return np.array(self.env.env.sim.data.geom_xpos[gid])
 
-    def tube(self) -> tuple[np.ndarray, float]:
+    def tube(self) -> tuple[FloatArray, float]:
         """Centre (xy) of the stand's tube and the z of its top."""
         ps = np.array([self.gpos(w) for w in self.walls])
         return ps[:, :2].mean(axis=0), float(ps[:, 2].mean()) + self.wall_half_h
 
-    def frame_rot(self) -> np.ndarray:
+    def frame_rot(self) -> FloatArray:
         return self.body_rot(self.frame_id)
 
-    def tool_rot(self) -> np.ndarray:
+    def tool_rot(self) -> FloatArray:
         return self.body_rot(self.tool_id)
 
-    def bar_dir(self) -> np.ndarray:
+    def bar_dir(self) -> FloatArray:
         """Unit vector along the bar from the rod to its free end (horizontal once the frame is up)."""
         d = self.spos("frame_hang_site") - self.spos("frame_intersection_site")
         return np.asarray(d / np.linalg.norm(d))
 
     # -------------------------------------------------------------------------------------------------------
-    def step(self) -> np.ndarray:
+    def step(self) -> FloatArray:
         if self.pname.startswith("f_"):
             return self.frame_step()
         return self.tool_step()
 
-    def frame_step(self) -> np.ndarray:
+    def frame_step(self) -> FloatArray:
         arm, n, mem, t = self.arms[0], self.pname, self.memo, self.t_phase
         fr = self.frame_rot()
         rod = fr[:, 2]  # from the tip towards the bar
@@ -191,12 +192,12 @@ class ToolHangExpert(_StateMachineExpert):
             self.go("t_hover")
         return arm.action(tgt, mem["rot"], -1.0, max_speed=0.6)
 
-    def plan_frame_goal(self) -> np.ndarray:
+    def plan_frame_goal(self) -> FloatArray:
         """Upright frame orientation (rod along +z, bar along a world axis) nearest to the present one, with
         the gripper's approach axis not pointing back towards the robot."""
         fr = self.frame_rot()
         g = self.arms[0].rot()
-        best: tuple[float, np.ndarray] | None = None
+        best: tuple[float, FloatArray] | None = None
         for k in range(4):
             goal = _yaw_rot(k * math.pi / 2)
             err = goal @ fr.T
@@ -209,7 +210,7 @@ class ToolHangExpert(_StateMachineExpert):
         return best[1]
 
     # -------------------------------------------------------------------------------------------------------
-    def tool_step(self) -> np.ndarray:
+    def tool_step(self) -> FloatArray:
         arm, n, mem, t = self.arms[0], self.pname, self.memo, self.t_phase
         tr = self.tool_rot()
         tool = self.body_pos(self.tool_id)
@@ -263,7 +264,7 @@ class ToolHangExpert(_StateMachineExpert):
         end = self.spos("frame_hang_site")  # bar centre line at its free end
         top_dir = math.sin(tilt) * (-b) + math.cos(tilt) * UP  # ring centre -> its top (in the plane)
 
-        def ring_at(s_top: float, h_top: float) -> np.ndarray:
+        def ring_at(s_top: float, h_top: float) -> FloatArray:
             """Ring centre placing the ring's inner top `s_top` inwards of the bar's end, `h_top` above its axis."""
             return np.asarray(end - s_top * b + h_top * UP - self.ring_r * top_dir)
 
@@ -315,7 +316,7 @@ class ToolHangExpert(_StateMachineExpert):
         back = mem["release"] - 0.08 * mem["rot"][:, 2]
         return arm.action(back, mem["rot"], -1.0, max_speed=0.4)
 
-    def ring_goal(self, b: np.ndarray, tilt: float, face: float) -> np.ndarray:
+    def ring_goal(self, b: FloatArray, tilt: float, face: float) -> FloatArray:
         """Tool orientation with the ring's plane across the bar, leaning `tilt` from vertical towards the rod,
         the handle (tool x) pointing down and outwards from the ring; `face` picks the sign of the ring axis."""
         x = math.sin(tilt) * b - math.cos(tilt) * UP

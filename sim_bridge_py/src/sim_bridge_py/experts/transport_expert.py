@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from ..arrays import FloatArray
 from .robosuite_experts import _Arm, _StateMachineExpert, _wrap
 
 DOWN = np.array([0.0, 0.0, -1.0])
@@ -31,7 +32,7 @@ SAFE_Z = 1.08
 GRASP_OFFSET = (0.035, 0.075)
 
 
-def grip_rot(approach: np.ndarray, closing: np.ndarray, ref: np.ndarray, flip: bool = True) -> np.ndarray:
+def grip_rot(approach: FloatArray, closing: FloatArray, ref: FloatArray, flip: bool = True) -> FloatArray:
     """End-effector orientation with its z axis along `approach` and the fingers closing along `closing`
     (the site's x axis), the sign of `closing` picked to stay nearest to the orientation `ref` (with `flip`)."""
     z = approach / np.linalg.norm(approach)
@@ -92,10 +93,10 @@ class TransportExpert(_StateMachineExpert):
         return {"final_phase": [p.name for p in self.ph], "retries": self.retries}
 
     # hammer geometry -------------------------------------------------------------------------------------------
-    def handle_center(self) -> np.ndarray:
+    def handle_center(self) -> FloatArray:
         return np.array(self.env.env.sim.data.geom_xpos[self.handle_geom])
 
-    def handle_axis(self) -> np.ndarray:
+    def handle_axis(self) -> FloatArray:
         """Unit vector along the handle, from its centre towards the head."""
         d = self.env.env.sim.data
         axis = np.array(d.geom_xmat[self.handle_geom]).reshape(3, 3)[:, 2]
@@ -103,7 +104,7 @@ class TransportExpert(_StateMachineExpert):
             axis = -axis
         return axis
 
-    def across_handle(self, arm: _Arm, ref: np.ndarray) -> np.ndarray:
+    def across_handle(self, arm: _Arm, ref: FloatArray) -> FloatArray:
         u = self.handle_axis()
         return grip_rot(DOWN, np.cross(np.array([0.0, 0.0, 1.0]), u), ref)
 
@@ -137,17 +138,17 @@ class TransportExpert(_StateMachineExpert):
         return best[1]
 
     # -------------------------------------------------------------------------------------------------------------
-    def step(self) -> np.ndarray:
+    def step(self) -> FloatArray:
         a0 = self.arm0()
         a1 = self.arm1()
         for p in self.ph:
             p.t += 1
         return np.concatenate([a0, a1])
 
-    def act(self, env: Any, obs: Any = None, stamp_ns: int = 0) -> np.ndarray | None:
+    def act(self, env: Any, obs: Any = None, stamp_ns: int = 0) -> FloatArray | None:
         return np.clip(self.step(), -1.0, 1.0)
 
-    def arm0(self) -> np.ndarray:
+    def arm0(self) -> FloatArray:
         arm, p, mem = self.arms[0], self.ph[0], self.m0
         lid = np.array(self.tr.lid_handle_pos)
         lid_rot = grip_rot(DOWN, np.array([1.0, 0.0, 0.0]), self.down[0])  # the handle is long along y
@@ -267,7 +268,7 @@ class TransportExpert(_StateMachineExpert):
         tgt = mem["release"] + np.array([0, -0.25, 0.1])  # back away towards robot 0
         return arm.action(tgt, mem["rot"], -1.0, max_speed=0.8)
 
-    def arm1(self) -> np.ndarray:
+    def arm1(self) -> FloatArray:
         arm, p, mem = self.arms[1], self.ph[1], self.m1
         n = p.name
         bin_z = self.table_z
@@ -375,12 +376,12 @@ class TransportExpert(_StateMachineExpert):
         return arm.action(mem["release"] + np.array([0, 0, 0.15]), mem["rot"], -1.0)
 
 
-def _rot_about_z(a: float) -> np.ndarray:
+def _rot_about_z(a: float) -> FloatArray:
     c, s = math.cos(a), math.sin(a)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _cube_axis(mat: np.ndarray, ref: np.ndarray) -> np.ndarray:
+def _cube_axis(mat: FloatArray, ref: FloatArray) -> FloatArray:
     """The cube's horizontal face normal nearest to `ref` (90-degree symmetry)."""
     x = mat[:, 0].copy()
     x[2] = 0.0

@@ -10,15 +10,18 @@ from __future__ import annotations
 import abc
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any, Generic, Literal, TypeVar, overload
 
 import numpy as np
+
+from ..arrays import FloatArray, ImageArray, IntArray
 
 
 @dataclass
 class ImageData:
     stamp_ns: int
     frame_id: str
-    image: np.ndarray  # (H, W, 3) uint8 for rgb8
+    image: ImageArray  # (H, W, 3) uint8 for rgb8
     encoding: str = "rgb8"
 
 
@@ -26,9 +29,9 @@ class ImageData:
 class JointStateData:
     stamp_ns: int
     names: list[str]
-    position: np.ndarray
-    velocity: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    effort: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    position: FloatArray
+    velocity: FloatArray = field(default_factory=lambda: np.zeros(0))
+    effort: FloatArray = field(default_factory=lambda: np.zeros(0))
     frame_id: str = ""
 
 
@@ -38,12 +41,12 @@ class TrajectoryData:
 
     stamp_ns: int
     joint_names: list[str]
-    positions: np.ndarray  # (T, D) float64; ragged input is padded with NaN
-    times_from_start_ns: np.ndarray  # (T,) int64
+    positions: FloatArray  # (T, D) float64; ragged input is padded with NaN
+    times_from_start_ns: IntArray  # (T,) int64
     frame_id: str = ""
     ragged: bool = False  # True when the points did not all have len(joint_names) positions
 
-    def point_times_ns(self) -> np.ndarray:
+    def point_times_ns(self) -> IntArray:
         return self.stamp_ns + self.times_from_start_ns.astype(np.int64)
 
 
@@ -56,7 +59,11 @@ class TriggerResult:
 @dataclass(frozen=True)
 class QosSpec:
     reliable: bool = True
-    depth: int = 10
+    depth: int = 10  # keep-last depth
+
+    def __post_init__(self) -> None:
+        if self.depth < 1:
+            raise ValueError(f"depth must be at least 1, not {self.depth}")
 
 
 SENSOR_QOS = QosSpec(reliable=False, depth=5)
@@ -75,9 +82,12 @@ class Publisher(abc.ABC):
         """Number of matched remote readers."""
 
 
-class Subscription(abc.ABC):
+M = TypeVar("M")  # the neutral message type of a subscription
+
+
+class Subscription(abc.ABC, Generic[M]):
     @abc.abstractmethod
-    def take(self) -> list:
+    def take(self) -> list[M]:
         """All messages received since the last call (neutral dataclasses), oldest first."""
 
     @abc.abstractmethod
@@ -109,8 +119,23 @@ class Transport(abc.ABC):
     @abc.abstractmethod
     def publisher(self, topic: str, kind: str, qos: QosSpec = DEFAULT_QOS) -> Publisher: ...
 
+    @overload
+    def subscription(self, topic: str, kind: Literal["image"], qos: QosSpec = ...) -> Subscription[ImageData]: ...
+    @overload
+    def subscription(
+        self, topic: str, kind: Literal["joint_state"], qos: QosSpec = ...
+    ) -> Subscription[JointStateData]: ...
+    @overload
+    def subscription(
+        self, topic: str, kind: Literal["trajectory"], qos: QosSpec = ...
+    ) -> Subscription[TrajectoryData]: ...
+    @overload
+    def subscription(self, topic: str, kind: Literal["clock"], qos: QosSpec = ...) -> Subscription[int]: ...
+    @overload
+    def subscription(self, topic: str, kind: str, qos: QosSpec = ...) -> Subscription[Any]: ...
     @abc.abstractmethod
-    def subscription(self, topic: str, kind: str, qos: QosSpec = DEFAULT_QOS) -> Subscription: ...
+    def subscription(self, topic: str, kind: str, qos: QosSpec = DEFAULT_QOS) -> Subscription[Any]:
+        """Messages of `kind` (image, joint_state, trajectory, clock) as neutral dataclasses (clock: ns)."""
 
     @abc.abstractmethod
     def trigger_client(self, service: str) -> TriggerClient: ...

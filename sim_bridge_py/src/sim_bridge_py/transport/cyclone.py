@@ -206,7 +206,7 @@ def trajectory_from_lists(
 
 
 class _CyclonePublisher(Publisher):
-    def __init__(self, writer: DataWriter, kind: str) -> None:
+    def __init__(self, writer: DataWriter[Any], kind: str) -> None:
         self._writer = writer
         self._kind = kind
 
@@ -217,13 +217,13 @@ class _CyclonePublisher(Publisher):
         return len(self._writer.get_matched_subscriptions())
 
 
-class _CycloneSubscription(Subscription):
-    def __init__(self, reader: DataReader, kind: str) -> None:
+class _CycloneSubscription(Subscription[Any]):
+    def __init__(self, reader: DataReader[Any], kind: str) -> None:
         self._reader = reader
         self._kind = kind
         self._type = _TYPES[kind]
 
-    def take(self) -> list:
+    def take(self) -> list[Any]:
         out = []
         while True:
             samples = self._reader.take(N=64)
@@ -334,11 +334,11 @@ class CycloneTransport(Transport):
             loopback = not os.environ.get("CYCLONEDDS_URI")
         self._domain = Domain(self.domain_id, loopback_config()) if loopback else None
         self._dp = DomainParticipant(self.domain_id)
-        self._topics: dict[str, Topic] = {}
+        self._topics: dict[str, Topic[Any]] = {}
         self._lock = threading.Lock()
         self._entities: list[Any] = []
 
-    def _topic(self, topic: str, kind: str) -> Topic:
+    def _topic(self, topic: str, kind: str) -> Topic[Any]:
         dds_name = "rt" + ros_topic_name(topic)
         with self._lock:
             if dds_name not in self._topics:
@@ -350,7 +350,7 @@ class CycloneTransport(Transport):
         self._entities.append(writer)
         return _CyclonePublisher(writer, kind)
 
-    def subscription(self, topic: str, kind: str, qos: QosSpec = DEFAULT_QOS) -> Subscription:
+    def subscription(self, topic: str, kind: str, qos: QosSpec = DEFAULT_QOS) -> Subscription[Any]:
         reader = DataReader(self._dp, self._topic(topic, kind), qos=_qos(qos))
         self._entities.append(reader)
         return _CycloneSubscription(reader, kind)

@@ -97,7 +97,7 @@ class RclpyTransport(Transport):
         pub = self._node.create_publisher(self._msg_type(kind), topic, self._qos(qos))
         return _RosPublisher(pub, kind, self._msg_type(kind))
 
-    def subscription(self, topic: str, kind: str, qos: QosSpec = DEFAULT_QOS) -> Subscription:
+    def subscription(self, topic: str, kind: str, qos: QosSpec = DEFAULT_QOS) -> Subscription[Any]:
         sub = _RosSubscription(kind)
         sub.handle = self._node.create_subscription(self._msg_type(kind), topic, sub.callback, self._qos(qos))
         return sub
@@ -167,11 +167,11 @@ class _RosPublisher(Publisher):
         return int(self._pub.get_subscription_count())
 
 
-class _RosSubscription(Subscription):
+class _RosSubscription(Subscription[Any]):
     def __init__(self, kind: str) -> None:
         self._kind = kind
         self._lock = threading.Lock()
-        self._queue: list = []
+        self._queue: list[Any] = []
         self.handle: Any = None
 
     def callback(self, m: Any) -> None:
@@ -197,7 +197,7 @@ class _RosSubscription(Subscription):
         with self._lock:
             self._queue.append(item)
 
-    def take(self) -> list:
+    def take(self) -> list[Any]:
         with self._lock:
             out, self._queue = self._queue, []
         return out
