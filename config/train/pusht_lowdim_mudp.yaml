@@ -1,10 +1,11 @@
 # diffusion_policy's lowdim PushT task (9 keypoints x 2 + agent_pos = 20 values; action 2;
 # horizon 16, To 2, Ta 8) with the mudp network at a CPU size: the DP-UNet of
-# pusht_lowdim_dp_unet.yaml (down_dims 128/256/512, kernel 5, 8 groups, FiLM scale + bias, step
+# pusht_lowdim_dp_unet.yaml (down_dims 64/128/256, kernel 5, 8 groups, FiLM scale + bias, step
 # embedding 128, obs as global condition: To x 20 = 40) whose down / up stages have a Modulated
-# Attention block (m_self_attention, 4 heads, FFN 4x) as their second block; batch 256.
+# Attention block (m_self_attention, 4 heads, FFN 4x) as their second block; batch 64.
 # Optimizer as diffusion_policy's UNet workspace: AdamW lr 1e-4, betas 0.95 / 0.999, weight
-# decay 1e-6. The training-throughput row `unet` of `benches/compare.sh --train`.
+# decay 1e-6. The Table II size (a quarter of the paper's 256/512/1024, as MTDP's 4 x 128 halves its
+# 8 x 256), batch and budget as the PushT MTDP run (14,167 steps of 64).
 # Data: python -m sim_bridge_py collect --task pusht --episodes 200 --out data/pusht_expert_200.zarr
 name: pusht_lowdim_mudp
 seed: 42
@@ -28,7 +29,7 @@ policy:
     global_cond_dim: 40
     n_obs_steps: 2
     diffusion_step_embed_dim: 128
-    down_dims: [128, 256, 512]
+    down_dims: [64, 128, 256]
     kernel_size: 5
     n_groups: 8
     cond_predict_scale: true
@@ -53,7 +54,7 @@ lr_warmup_steps: 500
 ema:
   power: 0.75
   max_value: 0.9999
-batch_size: 256
+batch_size: 64
 num_epochs: 100
 checkpoint_every_epochs: 5
 val_every_epochs: 1
