@@ -146,9 +146,9 @@ fn ros_cli_shipped_parameter_files_parse() {
     assert!(n >= 12, "{n} parameter files");
 }
 
-/// Every parameter file whose checkpoint ships in the repository matches it: cameras, low-dim
-/// size, action size and sampler resolve against the checkpoint's config (what the node checks
-/// at start-up), so `make demo` / `scripts/demo.sh` start with any of them.
+/// Every parameter file names a checkpoint that ships in the repository, and matches it:
+/// cameras, low-dim size, action size and sampler resolve against the checkpoint's config (what
+/// the node checks at start-up), so `make demo` / `scripts/demo.sh` start with any of them.
 #[test]
 fn ros_cli_shipped_parameter_files_match_their_checkpoints() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
@@ -161,9 +161,12 @@ fn ros_cli_shipped_parameter_files_match_their_checkpoints() {
         let raw = mtdp::ros::args::read_params_file(&p, "/mtdp_node").unwrap();
         let mut params = mtdp::ros::params::NodeParams::from_raw(&raw).unwrap();
         let ckpt = root.join(&params.checkpoint);
-        if !ckpt.exists() {
-            continue;
-        }
+        assert!(
+            ckpt.exists(),
+            "{} names {}, which is not in checkpoints/: ship it or remove the file",
+            p.display(),
+            ckpt.display()
+        );
         let policy = mtdp::policy::Policy::load(&ckpt)
             .unwrap_or_else(|e| panic!("{}: {}: {e}", p.display(), ckpt.display()));
         params
@@ -178,6 +181,10 @@ fn ros_cli_shipped_parameter_files_match_their_checkpoints() {
         "pusht_image_mtdp_i.yaml",
         "pusht_image_dp_transformer.yaml",
         "robosuite_lift_mtdp.yaml",
+        "pusht_lowdim_dp_dit.yaml",
+        "pusht_lowdim_dp_unet.yaml",
+        "pusht_lowdim_mudp.yaml",
+        "pusht_lowdim_mudp_i.yaml",
     ] {
         assert!(
             checked.iter().any(|c| c == want),

@@ -990,7 +990,7 @@ fn params_file_target() -> Result<Target, String> {
     for f in [
         "pusht_lowdim_mtdp.yaml",
         "pusht_image_mtdp.yaml",
-        "robosuite_transport_mtdp.yaml",
+        "robosuite_lift_mtdp.yaml",
         "pusht_lowdim_mtdp_dpmpp.yaml",
     ] {
         seeds.push(read(&config.join(f))?);
