@@ -31,8 +31,14 @@ $(VENV)/.stamp: sim_bridge_py/requirements.lock sim_bridge_py/pyproject.toml sim
 	bash sim_bridge_py/setup_venv.sh
 	touch $@
 
+# The CLI with every feature, then the node without `train` and `import` (mtdp_node/Cargo.toml):
+# the node's own build runs last, so it is the binary left at target/release/mtdp_node (a plain
+# `cargo build --release --bins` gives both binaries every feature). It links no HDF5.
 release:
-	cargo build --release --locked --bins
+	cargo build --release --locked --bin mtdp
+	cargo build --release --locked -p mtdp_node --no-default-features --bin mtdp_node
+	@! ldd target/release/mtdp_node | grep hdf5 \
+	  || { echo 'release: the node links HDF5 (above)'; exit 1; }
 
 demo: setup
 	bash scripts/demo.sh --task $(TASK) --model $(MODEL) --obs $(OBS) --episodes $(EPISODES) --out $(DEMO_OUT) \
@@ -41,6 +47,11 @@ demo: setup
 lint: venv
 	cargo fmt --all -- --check
 	cargo clippy --locked --workspace --all-targets -- -D warnings
+	@# the lean build (the node's: no training, no importers) and the tests that run in it
+	cargo clippy --locked -p mtdp_node --no-default-features --all-targets -- -D warnings
+	@! cargo tree --locked -p mtdp_node --no-default-features -e normal --prefix none \
+	  | grep -E '^(hdf5|zarrs|plotters|indicatif)' \
+	  || { echo 'lint: the lean mtdp_node depends on the crates above'; exit 1; }
 	@# the libraries take options from their callers: only the binaries read the environment
 	@! grep -rnE 'env::(var|var_os|vars|set_var)\b' mtdp_node/src msg_bridge/src --include=*.rs \
 	  | grep -v '^mtdp_node/src/bin/' || { echo 'lint: a library reads the environment (above)'; exit 1; }

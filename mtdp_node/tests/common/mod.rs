@@ -100,7 +100,8 @@ pub fn unpacked_fixture_file(name: &str) -> PathBuf {
     dst
 }
 
-/// Runs the `mtdp` CLI binary of this build with `args`.
+/// Runs the `mtdp` CLI binary of this build with `args` (built only with both features).
+#[cfg(all(feature = "train", feature = "import"))]
 pub fn run_mtdp(args: &[&std::ffi::OsStr]) -> std::process::Output {
     std::process::Command::new(env!("CARGO_BIN_EXE_mtdp"))
         .args(args)
@@ -122,6 +123,7 @@ pub fn succeeded(out: &std::process::Output, what: &str) -> String {
 
 /// Runs `mtdp <command> input -o output` expecting a refusal: exit status 1, one line on stderr
 /// naming every `needle`, no panic, and no output file. Returns that line.
+#[cfg(all(feature = "train", feature = "import"))]
 pub fn assert_import_refused(
     command: &str,
     input: &std::path::Path,
