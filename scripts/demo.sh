@@ -3,7 +3,7 @@
 #   scripts/demo.sh [--task pusht|lift|...] [--model mtdp|mtdp_i|dp_transformer|...] [--obs lowdim|image]
 #                   [--episodes N] [--params FILE] [--sim-config FILE] [--out DIR] [--seed S]
 #                   [--checkpoint F] [--sampler ddpm|ddim|dpmpp --steps N] [--spacing leading|trailing|linspace]
-#                   [--lockstep] [--max-steps N]
+#                   [--lockstep [--sim-inference S]] [--max-steps N]
 #                   [--node BIN]
 # --checkpoint / --sampler / --steps / --spacing override the parameter file (`-p name:=value`).
 # Starts target/release/mtdp_node with config/pusht_<obs>_<model>.yaml (PushT; the image policies
@@ -13,10 +13,13 @@
 # episodes, prints the results table and writes a rollout video of the first episode under --out.
 # --lockstep: the node on simulated time (use_sim_time:=true) and the bridge publishing /clock and
 # stepping only once each step's chunk is in: the schedule of real time, as fast as inference allows.
+# --sim-inference S: with --lockstep, the node schedules chained chunks with an inference time of
+# S seconds of sim time instead of the measured one (0: each chunk from its first action's step;
+# scores then do not depend on the machine's load).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 task=pusht model=mtdp obs=lowdim episodes=3 out=out/demo params="" seed=100000
-checkpoint="" sampler="" steps="" spacing="" sim_config="" lockstep=0 max_steps="" node=target/release/mtdp_node
+checkpoint="" sampler="" steps="" spacing="" sim_config="" lockstep=0 sim_inference="" max_steps="" node=target/release/mtdp_node
 while [ $# -gt 0 ]; do
   case "$1" in
     --task) task=$2; shift 2 ;;
@@ -32,6 +35,7 @@ while [ $# -gt 0 ]; do
     --steps) steps=$2; shift 2 ;;
     --spacing) spacing=$2; shift 2 ;;
     --lockstep) lockstep=1; shift ;;
+    --sim-inference) sim_inference=$2; shift 2 ;;
     --max-steps) max_steps=$2; shift 2 ;;
     --node) node=$2; shift 2 ;;
     *) echo "demo.sh: unknown option $1" >&2; exit 2 ;;
@@ -69,6 +73,9 @@ overrides=()
 if [ "$lockstep" = 1 ]; then
   overrides+=(-p "use_sim_time:=true")
   sim_args+=(--lockstep)
+  [ -z "$sim_inference" ] || overrides+=(-p "sim_inference_time_s:=$sim_inference")
+elif [ -n "$sim_inference" ]; then
+  echo "demo.sh: --sim-inference needs --lockstep" >&2; exit 2
 fi
 "$node" --ros-args --params-file "$params" "${overrides[@]}" > "$out/node.log" 2>&1 &
 node_pid=$!

@@ -119,6 +119,44 @@ def test_lockstep_on_sim_time_executes_a_chunk_at_every_step(tmp_path: Path) -> 
         assert extra["executed_points"] == ep["steps"] - 1, ep
 
 
+@contextmanager
+def cpu_load(n: int) -> Iterator[None]:
+    """`n` busy-looping processes for the duration."""
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+    try:
+        yield
+    finally:
+        for h in hogs:
+            h.kill()
+            h.wait()
+
+
+def _executed_actions(trace: Path) -> list[tuple[int, int, list[float] | None]]:
+    return [(d["episode"], d["step"], d["action"]) for d in map(json.loads, trace.read_text().splitlines())]
+
+
+def test_lockstep_with_a_fixed_sim_inference_time_does_not_depend_on_load(tmp_path: Path) -> None:
+    """`sim_inference_time_s:=0` (the evaluation protocol of scripts/eval_lib.sh): the same two
+    lockstep episodes, once on a quiet machine and once beside two busy-looping processes, execute
+    bit-identical actions at every step (chunks seeded per chunk, each from its first action's step).
+    DDPM 100 makes inference slow enough that the load moves the measured schedule
+    (`sim_inference_time_s:=-1`) across a control step: with it this test fails."""
+    params = POLICIES["lowdim"][0]
+    fixed = ("use_sim_time:=true", "sim_inference_time_s:=0", "sampler:=ddpm", "num_inference_steps:=100")
+    runs = {}
+    for name, load in (("quiet", 0), ("loaded", 2)):
+        with running_node(params, tmp_path, *fixed) as env, cpu_load(load):
+            trace = tmp_path / f"{name}.jsonl"
+            episodes = _run_bridge(env, tmp_path / name, "--lockstep", "--lockstep-timeout", "20",
+                                   "--trace", str(trace))
+        assert all(ep["extra"]["lockstep_timeouts"] == 0 and ep["held_steps"] == 1 for ep in episodes), episodes
+        runs[name] = _executed_actions(trace)
+        assert len(runs[name]) == sum(ep["steps"] for ep in episodes)
+    quiet, loaded = runs["quiet"], runs["loaded"]
+    diff = [(q, lo) for q, lo in zip(quiet, loaded) if q != lo]
+    assert len(quiet) == len(loaded) and not diff, diff[:3]
+
+
 def test_two_robots_in_one_domain_under_namespaces(tmp_path: Path) -> None:
     """Two node + bridge pairs on one ROS_DOMAIN_ID, `/robot1` with Ta = 8 and `/robot2` with
     Ta = 2, run at the same time: each bridge gets only its own node's chunks."""

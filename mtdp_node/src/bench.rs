@@ -85,14 +85,14 @@ pub fn flops_per_forward(cfg: &PolicyConfig) -> f64 {
     let to = cfg.n_obs_steps as f64;
     let macs = match &cfg.model {
         ModelConfig::DpTransformer(c) => {
-            let (n, tc) = (c.n_emb as f64, 1.0 + to);
+            let (n, tc) = (c.dims.n_emb as f64, 1.0 + to);
             let enc = if c.n_cond_layers > 0 {
                 c.n_cond_layers as f64 * tc * 12.0 * n * n
             } else {
                 tc * 8.0 * n * n
             };
             let attn = |q: f64, k: f64| q * k * n * 2.0;
-            let dec = c.n_layer as f64
+            let dec = c.dims.n_layer as f64
                 * (h * 4.0 * n * n
                     + attn(h, h)
                     + h * 2.0 * n * n
@@ -100,11 +100,11 @@ pub fn flops_per_forward(cfg: &PolicyConfig) -> f64 {
                     + attn(h, tc)
                     + h * 8.0 * n * n);
             enc + dec
-                + h * (c.input_dim as f64 + c.output_dim as f64) * n
-                + to * c.cond_dim as f64 * n
+                + h * (c.dims.input_dim as f64 + c.dims.output_dim as f64) * n
+                + to * c.dims.cond_dim as f64 * n
         }
         ModelConfig::Mtdp(c) => {
-            let (n, tc) = (c.n_emb as f64, 1.0 + to);
+            let (n, tc) = (c.dims.n_emb as f64, 1.0 + to);
             let enc = if c.n_cond_layers > 0 {
                 c.n_cond_layers as f64 * tc * 12.0 * n * n
             } else {
@@ -118,15 +118,16 @@ pub fn flops_per_forward(cfg: &PolicyConfig) -> f64 {
                 + attn(h, tc)
                 + h * 8.0 * n * n
                 + 6.0 * n * n;
-            enc + c.n_layer as f64 * per
+            enc + c.dims.n_layer as f64 * per
                 + tc * n * n
-                + h * (c.input_dim as f64 + c.output_dim as f64) * n
-                + to * c.cond_dim as f64 * n
+                + h * (c.dims.input_dim as f64 + c.dims.output_dim as f64) * n
+                + to * c.dims.cond_dim as f64 * n
         }
         ModelConfig::DpDit(c) => {
-            let n = c.n_emb as f64;
+            let n = c.dims.n_emb as f64;
             let per = h * 4.0 * n * n + h * h * n * 2.0 + h * 8.0 * n * n + 6.0 * n * n;
-            c.n_layer as f64 * per + h * (c.input_dim as f64 + c.output_dim as f64) * n
+            c.dims.n_layer as f64 * per
+                + h * (c.dims.input_dim as f64 + c.dims.output_dim as f64) * n
         }
         ModelConfig::DpUnet(u) | ModelConfig::Mudp(crate::model::mudp::Config { unet: u, .. }) => {
             let k = u.kernel_size as f64;

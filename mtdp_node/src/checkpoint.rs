@@ -586,7 +586,7 @@ mod tests {
         let mut c = tiny("mtdp");
         c["model"]["n_layer"] = 2_000_000.into();
         let ck = load(&c).unwrap();
-        assert!(matches!(&ck.config.model, ModelConfig::Mtdp(m) if m.n_layer == 2_000_000));
+        assert!(matches!(&ck.config.model, ModelConfig::Mtdp(m) if m.dims.n_layer == 2_000_000));
         let t = std::time::Instant::now();
         let e = crate::policy::Policy::from_checkpoint(ck, Path::new("t.safetensors"))
             .err()

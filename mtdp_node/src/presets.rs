@@ -6,7 +6,9 @@
 
 use crate::config::{LowDimSpec, ObsSpec, PolicyConfig};
 use crate::diffusion::{SamplerSpec, ScheduleConfig};
-use crate::model::{dp_dit, dp_transformer, dp_unet, mtdp, mudp, ModelConfig, FAMILIES};
+use crate::model::{
+    dp_dit, dp_transformer, dp_unet, mtdp, mudp, Family, ModelConfig, TransformerDims,
+};
 use crate::{Error, Result};
 
 /// The presets [`preset`] knows.
@@ -97,20 +99,14 @@ fn size(name: &str) -> Result<Size> {
 }
 
 /// Parses `family[:variant]` (e.g. `mtdp:dit_cross_attention`, `dp_unet`).
-pub fn parse_model(spec: &str) -> Result<(String, Option<mtdp::Variant>)> {
+pub fn parse_model(spec: &str) -> Result<(Family, Option<mtdp::Variant>)> {
     let (family, variant) = match spec.split_once(':') {
         Some((f, v)) => (f, Some(v)),
         None => (spec, None),
     };
-    if !FAMILIES.contains(&family) {
-        return Err(Error::Unknown {
-            kind: "model family",
-            name: family.into(),
-            expected: FAMILIES.join(", "),
-        });
-    }
+    let family: Family = family.parse()?;
     let variant = match variant {
-        Some(v) if family == "mtdp" => Some(v.parse()?),
+        Some(v) if family.has_variants() => Some(v.parse()?),
         Some(v) => {
             return Err(Error::config(format!(
                 "model family `{family}` has no variants (got `{v}`)"
@@ -118,7 +114,7 @@ pub fn parse_model(spec: &str) -> Result<(String, Option<mtdp::Variant>)> {
         }
         None => None,
     };
-    Ok((family.into(), variant))
+    Ok((family, variant))
 }
 
 /// The network of `family` at the preset's size.
@@ -136,56 +132,38 @@ pub fn model_config(preset_name: &str, model: &str) -> Result<ModelConfig> {
         n_groups: s.groups,
         cond_predict_scale: true,
     };
-    Ok(match family.as_str() {
-        "dp_transformer" => ModelConfig::DpTransformer(dp_transformer::Config {
-            input_dim: s.action,
-            output_dim: s.action,
-            horizon: s.horizon,
-            n_obs_steps: s.to,
-            cond_dim: s.cond,
-            n_layer: s.n_layer,
-            n_head: s.n_head,
-            n_emb: s.n_emb,
-            p_drop_emb: 0.0,
-            p_drop_attn: s.p_drop_attn,
+    let dims = TransformerDims {
+        input_dim: s.action,
+        output_dim: s.action,
+        horizon: s.horizon,
+        n_obs_steps: s.to,
+        cond_dim: s.cond,
+        n_layer: s.n_layer,
+        n_head: s.n_head,
+        n_emb: s.n_emb,
+        p_drop_emb: 0.0,
+        p_drop_attn: s.p_drop_attn,
+    };
+    Ok(match family {
+        Family::DpTransformer => ModelConfig::DpTransformer(dp_transformer::Config {
+            dims: dims.clone(),
             causal_attn: s.causal,
             time_as_cond: true,
             n_cond_layers: 0,
         }),
-        "mtdp" => ModelConfig::Mtdp(mtdp::Config {
-            input_dim: s.action,
-            output_dim: s.action,
-            horizon: s.horizon,
-            n_obs_steps: s.to,
-            cond_dim: s.cond,
-            n_layer: s.n_layer,
-            n_head: s.n_head,
-            n_emb: s.n_emb,
-            p_drop_emb: 0.0,
-            p_drop_attn: s.p_drop_attn,
+        Family::Mtdp => ModelConfig::Mtdp(mtdp::Config {
+            dims: dims.clone(),
             causal_attn: s.causal,
             n_cond_layers: 0,
             variant: variant.unwrap_or_default(),
         }),
-        "dp_dit" => ModelConfig::DpDit(dp_dit::Config {
-            input_dim: s.action,
-            output_dim: s.action,
-            horizon: s.horizon,
-            n_obs_steps: s.to,
-            cond_dim: s.cond,
-            n_layer: s.n_layer,
-            n_head: s.n_head,
-            n_emb: s.n_emb,
-            p_drop_emb: 0.0,
-            p_drop_attn: s.p_drop_attn,
-        }),
-        "dp_unet" => ModelConfig::DpUnet(unet),
-        "mudp" => ModelConfig::Mudp(mudp::Config {
+        Family::DpDit => ModelConfig::DpDit(dp_dit::Config { dims: dims.clone() }),
+        Family::DpUnet => ModelConfig::DpUnet(unet),
+        Family::Mudp => ModelConfig::Mudp(mudp::Config {
             unet,
             n_head: s.n_head,
             mlp_ratio: 4,
         }),
-        _ => unreachable!("parse_model checked the family"),
     })
 }
 

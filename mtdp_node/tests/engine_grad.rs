@@ -38,9 +38,9 @@ fn configs() -> Vec<(String, PolicyConfig)> {
         // ones)
         let mut wide = cfg.clone();
         match &mut wide.model {
-            ModelConfig::DpTransformer(c) => (c.n_emb, c.n_head) = (64, 2),
-            ModelConfig::Mtdp(c) => (c.n_emb, c.n_head) = (64, 2),
-            ModelConfig::DpDit(c) => (c.n_emb, c.n_head) = (64, 2),
+            ModelConfig::DpTransformer(c) => (c.dims.n_emb, c.dims.n_head) = (64, 2),
+            ModelConfig::Mtdp(c) => (c.dims.n_emb, c.dims.n_head) = (64, 2),
+            ModelConfig::DpDit(c) => (c.dims.n_emb, c.dims.n_head) = (64, 2),
             _ => {}
         }
         out.push((format!("{model} (head width 32)"), wide));

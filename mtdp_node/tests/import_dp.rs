@@ -59,9 +59,12 @@ fn transformer_checkpoint_maps_to_the_readme_config() {
     let ModelConfig::DpTransformer(m) = &cfg.model else {
         panic!("expected dp_transformer, got {:?}", cfg.model)
     };
-    assert_eq!((m.n_emb, m.n_layer, m.n_head), (64, 2, 4));
-    assert_eq!((m.input_dim, m.output_dim, m.cond_dim), (2, 2, 20));
-    assert_eq!((m.horizon, m.n_obs_steps), (16, 2));
+    assert_eq!((m.dims.n_emb, m.dims.n_layer, m.dims.n_head), (64, 2, 4));
+    assert_eq!(
+        (m.dims.input_dim, m.dims.output_dim, m.dims.cond_dim),
+        (2, 2, 20)
+    );
+    assert_eq!((m.dims.horizon, m.dims.n_obs_steps), (16, 2));
     assert!(m.time_as_cond);
     assert_eq!(m.n_cond_layers, 0);
     assert_eq!(cfg.schedule.num_train_timesteps, 100);

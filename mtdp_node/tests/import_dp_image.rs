@@ -129,7 +129,10 @@ fn transformer_hybrid_image_reproduces_diffusion_policy() {
     let mtdp::model::ModelConfig::DpTransformer(m) = &cfg.model else {
         panic!("expected dp_transformer, got {:?}", cfg.model)
     };
-    assert_eq!((m.n_layer, m.n_head, m.n_emb, m.cond_dim), (2, 4, 64, 130));
+    assert_eq!(
+        (m.dims.n_layer, m.dims.n_head, m.dims.n_emb, m.dims.cond_dim),
+        (2, 4, 64, 130)
+    );
     assert!(m.causal_attn);
 }
 

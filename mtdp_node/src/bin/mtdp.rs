@@ -329,11 +329,11 @@ fn run(cli: Cli) -> Result<()> {
             resume,
             quiet,
         } => {
-            // candle's CPU pool spin-waits at a barrier after every parallel elementwise op;
-            // with training batches on a busy 2-core machine that wasted ~5x the work itself
-            // (measured: 2.5 s -> 0.45 s per step). Elementwise ops therefore run on the calling
-            // thread unless CANDLE_NUM_THREADS says otherwise; matrix products still use every
-            // core. (Set before the first tensor op: candle reads it once.)
+            // The reference engine (candle): its CPU pool spin-waits at a barrier after every
+            // parallel elementwise op, which costs more than the op at training batch sizes
+            // (docs/training-log.md), so elementwise ops run on the calling thread unless
+            // CANDLE_NUM_THREADS says otherwise; matrix products still use every core. candle
+            // reads only this variable (once, before the first tensor op): it has no API.
             if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
                 std::env::set_var("CANDLE_NUM_THREADS", "1");
             }

@@ -14,8 +14,9 @@
 
 use candle_core::Tensor;
 
+use super::prediction::Denoiser;
 use super::schedule::{check_step_args, required_noise, spaced_timesteps};
-use super::{NoiseSchedule, PredictionType, Sampler, TimestepSpacing};
+use super::{NoiseSchedule, Sampler, TimestepSpacing};
 use crate::{Error, Result};
 
 #[derive(Clone, Copy, Debug)]
@@ -33,8 +34,7 @@ struct StepCoef {
 pub struct Ddim {
     timesteps: Vec<usize>,
     coefs: Vec<StepCoef>,
-    prediction: PredictionType,
-    clip: Option<f64>,
+    denoiser: Denoiser,
     stochastic: bool,
 }
 
@@ -70,8 +70,7 @@ impl Ddim {
         Ok(Self {
             timesteps,
             coefs,
-            prediction: cfg.prediction_type,
-            clip: cfg.clip_sample.then_some(cfg.clip_sample_range),
+            denoiser: Denoiser::new(cfg),
             stochastic: eta > 0.0,
         })
     }
@@ -95,22 +94,9 @@ impl Sampler for Ddim {
     ) -> Result<Tensor> {
         check_step_args(self.timesteps.len(), i, model_output, sample)?;
         let c = self.coefs[i];
-        let (x0, eps) = match self.prediction {
-            PredictionType::Epsilon => {
-                let x0 = (sample.affine(1.0 / c.sqrt_ab, 0.0)?
-                    - model_output.affine(c.sqrt_one_minus_ab / c.sqrt_ab, 0.0)?)?;
-                (x0, model_output.clone())
-            }
-            PredictionType::Sample => {
-                let eps = (sample.affine(1.0 / c.sqrt_one_minus_ab, 0.0)?
-                    - model_output.affine(c.sqrt_ab / c.sqrt_one_minus_ab, 0.0)?)?;
-                (model_output.clone(), eps)
-            }
-        };
-        let x0 = match self.clip {
-            Some(r) => x0.clamp(-r, r)?,
-            None => x0,
-        };
+        let (x0, eps) =
+            self.denoiser
+                .x0_and_eps(model_output, sample, c.sqrt_ab, c.sqrt_one_minus_ab)?;
         let prev = (x0.affine(c.sqrt_ab_prev, 0.0)? + eps.affine(c.dir, 0.0)?)?;
         if !self.stochastic {
             return Ok(prev);

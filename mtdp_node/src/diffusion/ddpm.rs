@@ -8,17 +8,18 @@
 
 use candle_core::Tensor;
 
+use super::prediction::Denoiser;
 use super::schedule::{check_step_args, required_noise, spaced_timesteps};
-use super::{NoiseSchedule, PredictionType, Sampler, TimestepSpacing};
+use super::{NoiseSchedule, Sampler, TimestepSpacing};
 use crate::Result;
 
 /// Per-step coefficients of the DDPM posterior mean and standard deviation.
 #[derive(Clone, Copy, Debug)]
 struct StepCoef {
-    /// 1 / sqrt(ab_t)
-    inv_sqrt_ab: f64,
-    /// sqrt(1 - ab_t) / sqrt(ab_t)
-    eps_to_x0: f64,
+    /// sqrt(ab_t)
+    alpha: f64,
+    /// sqrt(1 - ab_t)
+    sigma: f64,
     /// weight of the predicted x0 in the posterior mean
     c_x0: f64,
     /// weight of x_t in the posterior mean
@@ -33,8 +34,7 @@ struct StepCoef {
 pub struct Ddpm {
     timesteps: Vec<usize>,
     coefs: Vec<StepCoef>,
-    prediction: PredictionType,
-    clip: Option<f64>,
+    denoiser: Denoiser,
 }
 
 impl Ddpm {
@@ -55,8 +55,8 @@ impl Ddpm {
                 let cur_beta = 1.0 - cur_alpha;
                 let variance = (beta_prod_prev / beta_prod_t * cur_beta).max(1e-20);
                 StepCoef {
-                    inv_sqrt_ab: 1.0 / ab_t.sqrt(),
-                    eps_to_x0: beta_prod_t.sqrt() / ab_t.sqrt(),
+                    alpha: ab_t.sqrt(),
+                    sigma: beta_prod_t.sqrt(),
                     c_x0: ab_prev.sqrt() * cur_beta / beta_prod_t,
                     c_xt: cur_alpha.sqrt() * beta_prod_prev / beta_prod_t,
                     std: variance.sqrt(),
@@ -67,8 +67,7 @@ impl Ddpm {
         Ok(Self {
             timesteps,
             coefs,
-            prediction: cfg.prediction_type,
-            clip: cfg.clip_sample.then_some(cfg.clip_sample_range),
+            denoiser: Denoiser::new(cfg),
         })
     }
 }
@@ -91,16 +90,7 @@ impl Sampler for Ddpm {
     ) -> Result<Tensor> {
         check_step_args(self.timesteps.len(), i, model_output, sample)?;
         let c = self.coefs[i];
-        let x0 = match self.prediction {
-            PredictionType::Epsilon => {
-                (sample.affine(c.inv_sqrt_ab, 0.0)? - model_output.affine(c.eps_to_x0, 0.0)?)?
-            }
-            PredictionType::Sample => model_output.clone(),
-        };
-        let x0 = match self.clip {
-            Some(r) => x0.clamp(-r, r)?,
-            None => x0,
-        };
+        let x0 = self.denoiser.x0(model_output, sample, c.alpha, c.sigma)?;
         let mean = (x0.affine(c.c_x0, 0.0)? + sample.affine(c.c_xt, 0.0)?)?;
         if !c.noisy {
             return Ok(mean);

@@ -24,8 +24,9 @@
 
 use candle_core::Tensor;
 
+use super::prediction::Denoiser;
 use super::schedule::{check_step_args, dpm_linspace_timesteps};
-use super::{NoiseSchedule, PredictionType, Sampler};
+use super::{NoiseSchedule, Sampler};
 use crate::{Error, Result};
 
 /// One step's update, `x_next = a * x + b0 * x0_now + b1 * x0_prev`.
@@ -45,9 +46,7 @@ struct StepCoef {
 pub struct DpmSolverPP {
     timesteps: Vec<usize>,
     coefs: Vec<StepCoef>,
-    prediction: PredictionType,
-    /// `clip_sample_range` when the schedule clips the x0 prediction
-    clip: Option<f64>,
+    denoiser: Denoiser,
     /// (step index, x0 prediction) of the last step taken
     history: Option<(usize, Tensor)>,
 }
@@ -102,8 +101,7 @@ impl DpmSolverPP {
         Ok(Self {
             timesteps,
             coefs,
-            prediction: cfg.prediction_type,
-            clip: cfg.clip_sample.then_some(cfg.clip_sample_range),
+            denoiser: Denoiser::new(cfg),
             history: None,
         })
     }
@@ -130,17 +128,9 @@ impl Sampler for DpmSolverPP {
             self.history = None;
         }
         let c = self.coefs[i];
-        let x0 = match self.prediction {
-            PredictionType::Epsilon => {
-                (sample.affine(1.0 / c.alpha_s, 0.0)?
-                    - model_output.affine(c.sigma_s / c.alpha_s, 0.0)?)?
-            }
-            PredictionType::Sample => model_output.clone(),
-        };
-        let x0 = match self.clip {
-            Some(r) => x0.clamp(-r, r)?,
-            None => x0,
-        };
+        let x0 = self
+            .denoiser
+            .x0(model_output, sample, c.alpha_s, c.sigma_s)?;
         let prev = match (c.second, self.history.take()) {
             (Some((b0, b1)), Some((j, m1))) if j + 1 == i => {
                 if m1.shape() != x0.shape() {

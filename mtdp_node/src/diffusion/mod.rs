@@ -11,6 +11,7 @@
 pub mod ddim;
 pub mod ddpm;
 pub mod dpmpp;
+mod prediction;
 pub mod schedule;
 
 use candle_core::Tensor;

@@ -10,7 +10,7 @@ use super::gemm::Isa;
 use super::math;
 use super::ops::{self, AttnShape, Dense, MaskRng, Norm, NormTape};
 use super::params::Layout;
-use crate::model::mtdp::Variant;
+use crate::nn::modulation::Variant;
 use crate::Result;
 
 /// What a block's forward and backward need to know of its network.

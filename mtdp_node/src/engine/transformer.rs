@@ -15,8 +15,8 @@ use super::block::{
 use super::gemm::Isa;
 use super::ops::{self, Dense, MaskRng, Norm, NormTape};
 use super::params::Layout;
-use crate::model::mtdp::Variant;
 use crate::model::ModelConfig;
+use crate::nn::modulation::Variant;
 use crate::{Error, Result};
 
 /// Which family a [`TransformerNet`] is.
@@ -196,25 +196,25 @@ impl TransformerNet {
                          (time_as_cond: false); use engine: reference",
                     ));
                 }
-                let n = c.n_emb;
-                let s = 1 + if c.cond_dim > 0 { c.n_obs_steps } else { 0 };
-                let masked = c.causal_attn && c.cond_dim > 0;
+                let n = c.dims.n_emb;
+                let s = c.dims.memory_tokens();
+                let masked = c.causal_attn && c.dims.cond_dim > 0;
                 Self {
                     kind: Kind::DpTransformer,
                     dims: Dims {
                         n,
-                        heads: c.n_head,
-                        l: c.horizon,
+                        heads: c.dims.n_head,
+                        l: c.dims.horizon,
                         s,
-                        input_dim: c.input_dim,
-                        output_dim: c.output_dim,
-                        cond_dim: c.cond_dim,
-                        n_obs_steps: c.n_obs_steps,
+                        input_dim: c.dims.input_dim,
+                        output_dim: c.dims.output_dim,
+                        cond_dim: c.dims.cond_dim,
+                        n_obs_steps: c.dims.n_obs_steps,
                     },
-                    input_emb: Dense::new(l, "model.input_emb", c.input_dim, n)?,
-                    pos_emb: l.range("model.pos_emb", &[1, c.horizon, n])?,
-                    cond: Condition::Memory(cond_path(l, n, c.cond_dim, s, c.n_cond_layers)?),
-                    blocks: (0..c.n_layer)
+                    input_emb: Dense::new(l, "model.input_emb", c.dims.input_dim, n)?,
+                    pos_emb: l.range("model.pos_emb", &[1, c.dims.horizon, n])?,
+                    cond: Condition::Memory(cond_path(l, n, c.dims.cond_dim, s, c.n_cond_layers)?),
+                    blocks: (0..c.dims.n_layer)
                         .map(|i| {
                             plain_layer(
                                 l,
@@ -227,37 +227,37 @@ impl TransformerNet {
                         .collect::<Result<_>>()?,
                     fin: Final::Norm(
                         Norm::affine(l, "model.ln_f", n)?,
-                        Dense::new(l, "model.head", n, c.output_dim)?,
+                        Dense::new(l, "model.head", n, c.dims.output_dim)?,
                     ),
-                    causal: c.causal_attn.then(|| ops::causal_mask(c.horizon)),
-                    memory_mask: masked.then(|| ops::memory_mask(c.horizon, s)),
-                    p_drop_emb: c.p_drop_emb,
-                    p_drop: c.p_drop_attn,
+                    causal: c.causal_attn.then(|| ops::causal_mask(c.dims.horizon)),
+                    memory_mask: masked.then(|| ops::memory_mask(c.dims.horizon, s)),
+                    p_drop_emb: c.dims.p_drop_emb,
+                    p_drop: c.dims.p_drop_attn,
                 }
             }
             ModelConfig::Mtdp(c) => {
-                let n = c.n_emb;
-                let s = 1 + if c.cond_dim > 0 { c.n_obs_steps } else { 0 };
-                let masked = c.causal_attn && c.cond_dim > 0;
+                let n = c.dims.n_emb;
+                let s = c.dims.memory_tokens();
+                let masked = c.causal_attn && c.dims.cond_dim > 0;
                 Self {
                     kind: Kind::Mtdp,
                     dims: Dims {
                         n,
-                        heads: c.n_head,
-                        l: c.horizon,
+                        heads: c.dims.n_head,
+                        l: c.dims.horizon,
                         s,
-                        input_dim: c.input_dim,
-                        output_dim: c.output_dim,
-                        cond_dim: c.cond_dim,
-                        n_obs_steps: c.n_obs_steps,
+                        input_dim: c.dims.input_dim,
+                        output_dim: c.dims.output_dim,
+                        cond_dim: c.dims.cond_dim,
+                        n_obs_steps: c.dims.n_obs_steps,
                     },
-                    input_emb: Dense::new(l, "model.input_emb", c.input_dim, n)?,
-                    pos_emb: l.range("model.pos_emb", &[1, c.horizon, n])?,
+                    input_emb: Dense::new(l, "model.input_emb", c.dims.input_dim, n)?,
+                    pos_emb: l.range("model.pos_emb", &[1, c.dims.horizon, n])?,
                     cond: Condition::MemoryAndProj(
-                        cond_path(l, n, c.cond_dim, s, c.n_cond_layers)?,
+                        cond_path(l, n, c.dims.cond_dim, s, c.n_cond_layers)?,
                         Dense::new(l, "model.cond_proj", s * n, n)?,
                     ),
-                    blocks: (0..c.n_layer)
+                    blocks: (0..c.dims.n_layer)
                         .map(|i| {
                             modulated_block(
                                 l,
@@ -275,45 +275,45 @@ impl TransformerNet {
                         .collect::<Result<_>>()?,
                     fin: Final::Modulated(
                         Dense::new(l, "model.final_layer.adaLN_modulation.1", n, 2 * n)?,
-                        Dense::new(l, "model.head", n, c.output_dim)?,
+                        Dense::new(l, "model.head", n, c.dims.output_dim)?,
                     ),
-                    causal: c.causal_attn.then(|| ops::causal_mask(c.horizon)),
-                    memory_mask: masked.then(|| ops::memory_mask(c.horizon, s)),
-                    p_drop_emb: c.p_drop_emb,
-                    p_drop: c.p_drop_attn,
+                    causal: c.causal_attn.then(|| ops::causal_mask(c.dims.horizon)),
+                    memory_mask: masked.then(|| ops::memory_mask(c.dims.horizon, s)),
+                    p_drop_emb: c.dims.p_drop_emb,
+                    p_drop: c.dims.p_drop_attn,
                 }
             }
             ModelConfig::DpDit(c) => {
-                let n = c.n_emb;
+                let n = c.dims.n_emb;
                 Self {
                     kind: Kind::DpDit,
                     dims: Dims {
                         n,
-                        heads: c.n_head,
-                        l: c.horizon,
+                        heads: c.dims.n_head,
+                        l: c.dims.horizon,
                         s: 0,
-                        input_dim: c.input_dim,
-                        output_dim: c.output_dim,
-                        cond_dim: c.cond_dim,
-                        n_obs_steps: c.n_obs_steps,
+                        input_dim: c.dims.input_dim,
+                        output_dim: c.dims.output_dim,
+                        cond_dim: c.dims.cond_dim,
+                        n_obs_steps: c.dims.n_obs_steps,
                     },
-                    input_emb: Dense::new(l, "model.input_emb", c.input_dim, n)?,
-                    pos_emb: l.range("model.pos_emb", &[1, c.horizon, n])?,
+                    input_emb: Dense::new(l, "model.input_emb", c.dims.input_dim, n)?,
+                    pos_emb: l.range("model.pos_emb", &[1, c.dims.horizon, n])?,
                     cond: Condition::Dit {
                         t0: Dense::new(l, "model.t_embedder.mlp.0", n, n)?,
                         t2: Dense::new(l, "model.t_embedder.mlp.2", n, n)?,
-                        cond_emb: if c.cond_dim > 0 {
+                        cond_emb: if c.dims.cond_dim > 0 {
                             Some(Dense::new(
                                 l,
                                 "model.cond_emb",
-                                c.n_obs_steps * c.cond_dim,
+                                c.dims.n_obs_steps * c.dims.cond_dim,
                                 n,
                             )?)
                         } else {
                             None
                         },
                     },
-                    blocks: (0..c.n_layer)
+                    blocks: (0..c.dims.n_layer)
                         .map(|i| {
                             modulated_block(
                                 l,
@@ -331,12 +331,12 @@ impl TransformerNet {
                         .collect::<Result<_>>()?,
                     fin: Final::Modulated(
                         Dense::new(l, "model.final_layer.adaLN_modulation.1", n, 2 * n)?,
-                        Dense::new(l, "model.head", n, c.output_dim)?,
+                        Dense::new(l, "model.head", n, c.dims.output_dim)?,
                     ),
                     causal: None,
                     memory_mask: None,
-                    p_drop_emb: c.p_drop_emb,
-                    p_drop: c.p_drop_attn,
+                    p_drop_emb: c.dims.p_drop_emb,
+                    p_drop: c.dims.p_drop_attn,
                 }
             }
             ModelConfig::DpUnet(_) | ModelConfig::Mudp(_) => return Ok(None),

@@ -16,8 +16,8 @@ use super::ops::{self, Dense};
 use super::params::Layout;
 use super::transformer::Input;
 use crate::model::dp_unet;
-use crate::model::mtdp::Variant;
 use crate::model::ModelConfig;
+use crate::nn::modulation::Variant;
 use crate::{Error, Result};
 
 /// `Conv1d(k, pad k/2) -> GroupNorm -> Mish` (`block.0`, `block.1`).

@@ -405,7 +405,7 @@ impl FAdaLn {
 
 /// One Modulated Attention block (MTDP decoder layer / DiT block).
 pub(crate) struct FModBlock {
-    variant: crate::model::mtdp::Variant,
+    variant: crate::nn::modulation::Variant,
     sa: Option<FMha>,
     ca: Option<FMha>,
     ff: FFeedForward,
@@ -457,7 +457,7 @@ impl FModBlock {
         mem_mask: Option<&[f32]>,
         s: &mut Scratch,
     ) -> Result<()> {
-        use crate::model::mtdp::Variant;
+        use crate::nn::modulation::Variant;
         let v = |i: usize| &m[i * n..(i + 1) * n];
         let attn_mod = Some((v(0), v(1), v(2)));
         // which attention sublayer the first three vectors modulate; the other one is plain

@@ -467,11 +467,7 @@ pub struct FastUnet {
 }
 
 impl FastUnet {
-    /// `None` when the network has a local condition (the fast path does not take one).
-    pub fn from(m: &ConditionalUnet1D, opts: &FastOptions) -> Result<Option<Self>> {
-        if m.local_cond_encoder.is_some() {
-            return Ok(None);
-        }
+    pub fn from(m: &ConditionalUnet1D, opts: &FastOptions) -> Result<Self> {
         let p = opts.weights;
         let second = |b: &dyn StageBlock| b.fast(opts);
         let down = m
@@ -504,7 +500,7 @@ impl FastUnet {
                 })
                 .collect::<Result<_>>()?;
         let (o, i, _) = m.final_conv.weight().dims3()?;
-        Ok(Some(Self {
+        Ok(Self {
             freqs: values(&m.step_encoder.emb.freqs)?,
             step_l1: FLinear::from(&m.step_encoder.l1, p)?,
             step_l2: FLinear::from(&m.step_encoder.l2, p)?,
@@ -525,7 +521,7 @@ impl FastUnet {
             n_obs_steps: m.n_obs_steps,
             input_dim: o,
             pool: Pool::new(opts.threads).with_kernels(opts.kernels),
-        }))
+        })
     }
 
     fn step_dim(&self) -> usize {

@@ -63,7 +63,7 @@ use super::ImportOptions;
 use crate::checkpoint::{check_declared_sizes, strict_var_builder, StrictWeights};
 use crate::config::{CameraSpec, LowDimSpec, ObsSpec, PolicyConfig};
 use crate::import_lerobot::weights::permute_condition_columns;
-use crate::model::{dp_transformer, dp_unet, ModelConfig};
+use crate::model::{dp_transformer, dp_unet, ModelConfig, TransformerDims};
 use crate::normalizer::{Affine, LinearNormalizer};
 use crate::policy::Policy;
 use crate::vision::crop::CenterRounding;
@@ -283,16 +283,18 @@ pub(crate) fn map(
         }
         // defaults of DiffusionTransformerHybridImagePolicy.__init__
         let c = dp_transformer::Config {
-            input_dim: action_dim,
-            output_dim: action_dim,
-            horizon,
-            n_obs_steps,
-            cond_dim: per_step,
-            n_layer: policy.usize_or("n_layer", 8)?,
-            n_head: policy.usize_or("n_head", 4)?,
-            n_emb: policy.usize_or("n_emb", 256)?,
-            p_drop_emb: policy.f64_or("p_drop_emb", 0.0)?,
-            p_drop_attn: policy.f64_or("p_drop_attn", 0.3)?,
+            dims: TransformerDims {
+                input_dim: action_dim,
+                output_dim: action_dim,
+                horizon,
+                n_obs_steps,
+                cond_dim: per_step,
+                n_layer: policy.usize_or("n_layer", 8)?,
+                n_head: policy.usize_or("n_head", 4)?,
+                n_emb: policy.usize_or("n_emb", 256)?,
+                p_drop_emb: policy.f64_or("p_drop_emb", 0.0)?,
+                p_drop_attn: policy.f64_or("p_drop_attn", 0.3)?,
+            },
             causal_attn: policy.bool_or("causal_attn", true)?,
             time_as_cond: policy.bool_or("time_as_cond", true)?,
             n_cond_layers: policy.usize_or("n_cond_layers", 0)?,

@@ -19,7 +19,7 @@ use crate::config::{LowDimSpec, ObsSpec, PolicyConfig};
 use crate::diffusion::{
     BetaSchedule, PredictionType, SamplerKind, SamplerSpec, ScheduleConfig, TimestepSpacing,
 };
-use crate::model::{dp_transformer, dp_unet, ModelConfig};
+use crate::model::{dp_transformer, dp_unet, ModelConfig, TransformerDims};
 use crate::{Error, Result};
 
 /// The result of the mapping, with the reference class names for the metadata.
@@ -372,19 +372,23 @@ pub fn policy_config(cfg: &Json, tensors: &BTreeMap<String, Tensor>) -> Result<M
             checks.eq(
                 "policy.model.input_dim vs policy.action_dim",
                 action_dim,
-                c.input_dim,
+                c.dims.input_dim,
             );
             checks.eq(
                 "policy.model.output_dim vs policy.action_dim",
                 action_dim,
-                c.output_dim,
+                c.dims.output_dim,
             );
             checks.eq(
                 "policy.model.cond_dim vs policy.obs_dim",
                 obs_dim,
-                c.cond_dim,
+                c.dims.cond_dim,
             );
-            checks.eq("policy.model.horizon vs policy.horizon", horizon, c.horizon);
+            checks.eq(
+                "policy.model.horizon vs policy.horizon",
+                horizon,
+                c.dims.horizon,
+            );
         }
         ModelConfig::DpUnet(c) => {
             checks.eq(
@@ -453,31 +457,33 @@ fn transformer(
 ) -> Result<ModelConfig> {
     // defaults of TransformerForDiffusion.__init__
     let c = dp_transformer::Config {
-        input_dim: m.usize_req("input_dim")?,
-        output_dim: m.usize_req("output_dim")?,
-        horizon: m.usize_or("horizon", horizon)?,
-        n_obs_steps: m.usize_or("n_obs_steps", n_obs_steps)?,
-        cond_dim: m.usize_or("cond_dim", 0)?,
-        n_layer: m.usize_or("n_layer", 12)?,
-        n_head: m.usize_or("n_head", 12)?,
-        n_emb: m.usize_or("n_emb", 768)?,
-        p_drop_emb: m.f64_or("p_drop_emb", 0.1)?,
-        p_drop_attn: m.f64_or("p_drop_attn", 0.1)?,
+        dims: TransformerDims {
+            input_dim: m.usize_req("input_dim")?,
+            output_dim: m.usize_req("output_dim")?,
+            horizon: m.usize_or("horizon", horizon)?,
+            n_obs_steps: m.usize_or("n_obs_steps", n_obs_steps)?,
+            cond_dim: m.usize_or("cond_dim", 0)?,
+            n_layer: m.usize_or("n_layer", 12)?,
+            n_head: m.usize_or("n_head", 12)?,
+            n_emb: m.usize_or("n_emb", 768)?,
+            p_drop_emb: m.f64_or("p_drop_emb", 0.1)?,
+            p_drop_attn: m.f64_or("p_drop_attn", 0.1)?,
+        },
         causal_attn: m.bool_or("causal_attn", false)?,
         time_as_cond: m.bool_or("time_as_cond", true)?,
         n_cond_layers: m.usize_or("n_cond_layers", 0)?,
     };
-    if !m.bool_or("obs_as_cond", true)? || c.cond_dim == 0 {
+    if !m.bool_or("obs_as_cond", true)? || c.dims.cond_dim == 0 {
         return Err(Error::config(
             "cfg.policy.model has obs_as_cond = false / cond_dim = 0: an unconditioned \
              (inpainting) transformer is not supported",
         ));
     }
-    if c.n_obs_steps != n_obs_steps {
+    if c.dims.n_obs_steps != n_obs_steps {
         checks.eq(
             "policy.model.n_obs_steps vs policy.n_obs_steps",
             n_obs_steps,
-            c.n_obs_steps,
+            c.dims.n_obs_steps,
         );
     }
     check_transformer(&c, "cfg.policy.model", tensors, checks)?;
@@ -492,39 +498,43 @@ pub(crate) fn check_transformer(
     tensors: &BTreeMap<String, Tensor>,
     checks: &mut Checks,
 ) -> Result<()> {
-    if c.n_head == 0 || !c.n_emb.is_multiple_of(c.n_head) {
+    if c.dims.n_head == 0 || !c.dims.n_emb.is_multiple_of(c.dims.n_head) {
         return Err(Error::config(format!(
             "{section}.n_emb ({}) is not divisible by n_head ({})",
-            c.n_emb, c.n_head
+            c.dims.n_emb, c.dims.n_head
         )));
     }
     let w = shape(tensors, "model.input_emb.weight")?;
-    checks.eq("n_emb (model.input_emb.weight rows)", c.n_emb, dim(w, 0));
+    checks.eq(
+        "n_emb (model.input_emb.weight rows)",
+        c.dims.n_emb,
+        dim(w, 0),
+    );
     checks.eq(
         "input_dim (model.input_emb.weight columns)",
-        c.input_dim,
+        c.dims.input_dim,
         *w.last().unwrap_or(&0),
     );
     let w = shape(tensors, "model.head.weight")?;
     checks.eq(
         "output_dim (model.head.weight rows)",
-        c.output_dim,
+        c.dims.output_dim,
         dim(w, 0),
     );
     let w = shape(tensors, "model.cond_obs_emb.weight")?;
     checks.eq(
         "cond_dim (model.cond_obs_emb.weight columns)",
-        c.cond_dim,
+        c.dims.cond_dim,
         *w.last().unwrap_or(&0),
     );
-    let t_tokens = c.horizon + usize::from(!c.time_as_cond);
+    let t_tokens = c.dims.horizon + usize::from(!c.time_as_cond);
     let w = shape(tensors, "model.pos_emb")?;
     checks.eq(
         "horizon (model.pos_emb tokens)",
         t_tokens,
         *w.get(1).unwrap_or(&0),
     );
-    let t_cond = 1 + c.n_obs_steps - usize::from(!c.time_as_cond);
+    let t_cond = 1 + c.dims.n_obs_steps - usize::from(!c.time_as_cond);
     let w = shape(tensors, "model.cond_pos_emb")?;
     checks.eq(
         "1 + n_obs_steps (model.cond_pos_emb tokens)",
@@ -533,7 +543,7 @@ pub(crate) fn check_transformer(
     );
     checks.eq(
         "n_layer (model.decoder.layers.*)",
-        c.n_layer,
+        c.dims.n_layer,
         count_indexed(tensors, "model.decoder.layers."),
     );
     let enc_layers = count_indexed(tensors, "model.encoder.layers.");

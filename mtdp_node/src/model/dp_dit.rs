@@ -4,26 +4,17 @@ use candle_core::Tensor;
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-use super::mtdp::{ModulatedHead, Variant};
+use super::mtdp::ModulatedHead;
+use super::transformer_dims::TransformerDims;
 use crate::nn::embedding::SinusoidalPosEmb;
-use crate::nn::modulation::ModulatedBlock;
+use crate::nn::modulation::{ModulatedBlock, Variant};
 use crate::nn::{dropout, silu, Linear, DP_INIT};
 use crate::Result;
 
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 pub struct Config {
-    pub input_dim: usize,
-    pub output_dim: usize,
-    pub horizon: usize,
-    pub n_obs_steps: usize,
-    pub cond_dim: usize,
-    pub n_layer: usize,
-    pub n_head: usize,
-    pub n_emb: usize,
-    #[serde(default)]
-    pub p_drop_emb: f64,
-    #[serde(default)]
-    pub p_drop_attn: f64,
+    #[serde(flatten)]
+    pub dims: TransformerDims,
 }
 
 /// DP-DiT: `c = t_embedder(t) + cond_emb(flatten(obs))`; DiT blocks (adaLN-Zero self-attention
@@ -42,29 +33,29 @@ pub struct DpDit {
 
 impl DpDit {
     pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
-        let n = cfg.n_emb;
-        let blocks = (0..cfg.n_layer)
+        let n = cfg.dims.n_emb;
+        let blocks = (0..cfg.dims.n_layer)
             .map(|i| {
                 ModulatedBlock::new(
                     Variant::DitSelfAttention,
                     n,
-                    cfg.n_head,
+                    cfg.dims.n_head,
                     n,
                     4 * n,
-                    cfg.p_drop_attn,
+                    cfg.dims.p_drop_attn,
                     vb.pp(format!("blocks.{i}")),
                 )
             })
             .collect::<Result<_>>()?;
         Ok(Self {
-            input_emb: Linear::with_init(cfg.input_dim, n, DP_INIT, vb.pp("input_emb"))?,
-            pos_emb: vb.get_with_hints((1, cfg.horizon, n), "pos_emb", DP_INIT)?,
+            input_emb: Linear::with_init(cfg.dims.input_dim, n, DP_INIT, vb.pp("input_emb"))?,
+            pos_emb: vb.get_with_hints((1, cfg.dims.horizon, n), "pos_emb", DP_INIT)?,
             time_freq: SinusoidalPosEmb::new(n, vb.device())?,
             t_mlp0: Linear::with_init(n, n, DP_INIT, vb.pp("t_embedder.mlp.0"))?,
             t_mlp2: Linear::with_init(n, n, DP_INIT, vb.pp("t_embedder.mlp.2"))?,
-            cond_emb: if cfg.cond_dim > 0 {
+            cond_emb: if cfg.dims.cond_dim > 0 {
                 Some(Linear::with_init(
-                    cfg.n_obs_steps * cfg.cond_dim,
+                    cfg.dims.n_obs_steps * cfg.dims.cond_dim,
                     n,
                     DP_INIT,
                     vb.pp("cond_emb"),
@@ -73,8 +64,8 @@ impl DpDit {
                 None
             },
             blocks,
-            final_layer: ModulatedHead::new(n, n, cfg.output_dim, true, &vb)?,
-            p_drop_emb: cfg.p_drop_emb,
+            final_layer: ModulatedHead::new(n, n, cfg.dims.output_dim, true, &vb)?,
+            p_drop_emb: cfg.dims.p_drop_emb,
         })
     }
 }

@@ -4,6 +4,7 @@ use candle_core::Tensor;
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
+use super::transformer_dims::TransformerDims;
 use crate::nn::embedding::SinusoidalPosEmb;
 use crate::nn::transformer::{causal_mask, memory_mask, DecoderLayer, Encoder};
 use crate::nn::{dropout, mish, LayerNorm, Linear, DP_INIT};
@@ -12,22 +13,8 @@ use crate::Result;
 /// Arguments of `TransformerForDiffusion.__init__`, same names.
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 pub struct Config {
-    pub input_dim: usize,
-    pub output_dim: usize,
-    pub horizon: usize,
-    pub n_obs_steps: usize,
-    /// Per-step observation feature size; 0 = no observation condition.
-    pub cond_dim: usize,
-    #[serde(default = "d_n_layer")]
-    pub n_layer: usize,
-    #[serde(default = "d_n_head")]
-    pub n_head: usize,
-    #[serde(default = "d_n_emb")]
-    pub n_emb: usize,
-    #[serde(default)]
-    pub p_drop_emb: f64,
-    #[serde(default)]
-    pub p_drop_attn: f64,
+    #[serde(flatten)]
+    pub dims: TransformerDims,
     #[serde(default)]
     pub causal_attn: bool,
     #[serde(default = "d_true")]
@@ -37,15 +24,6 @@ pub struct Config {
     pub n_cond_layers: usize,
 }
 
-fn d_n_layer() -> usize {
-    8
-}
-fn d_n_head() -> usize {
-    4
-}
-fn d_n_emb() -> usize {
-    256
-}
 fn d_true() -> bool {
     true
 }
@@ -184,52 +162,52 @@ pub struct TransformerForDiffusion {
 
 impl TransformerForDiffusion {
     pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
-        let obs_as_cond = cfg.cond_dim > 0;
+        let obs_as_cond = cfg.dims.cond_dim > 0;
         if obs_as_cond && !cfg.time_as_cond {
             return Err(crate::Error::config(
                 "dp_transformer: observations as condition require time_as_cond = true",
             ));
         }
-        let mut t = cfg.horizon;
+        let mut t = cfg.dims.horizon;
         let mut t_cond = 1;
         if !cfg.time_as_cond {
             t += 1;
             t_cond -= 1;
         }
         if obs_as_cond {
-            t_cond += cfg.n_obs_steps;
+            t_cond += cfg.dims.n_obs_steps;
         }
         let dev = vb.device().clone();
         let encoder_only = t_cond == 0;
         let body = if encoder_only {
             Body::EncoderOnly {
                 encoder: Encoder::new(
-                    cfg.n_layer,
-                    cfg.n_emb,
-                    cfg.n_head,
-                    cfg.p_drop_attn,
+                    cfg.dims.n_layer,
+                    cfg.dims.n_emb,
+                    cfg.dims.n_head,
+                    cfg.dims.p_drop_attn,
                     vb.pp("encoder"),
                 )?,
             }
         } else {
             let cond = CondPath::new(
                 &CondPathConfig {
-                    n_emb: cfg.n_emb,
-                    n_head: cfg.n_head,
-                    cond_dim: cfg.cond_dim,
+                    n_emb: cfg.dims.n_emb,
+                    n_head: cfg.dims.n_head,
+                    cond_dim: cfg.dims.cond_dim,
                     t_cond,
                     n_cond_layers: cfg.n_cond_layers,
-                    p_drop_emb: cfg.p_drop_emb,
-                    p_drop_attn: cfg.p_drop_attn,
+                    p_drop_emb: cfg.dims.p_drop_emb,
+                    p_drop_attn: cfg.dims.p_drop_attn,
                 },
                 &vb,
             )?;
-            let decoder = (0..cfg.n_layer)
+            let decoder = (0..cfg.dims.n_layer)
                 .map(|i| {
                     DecoderLayer::new(
-                        cfg.n_emb,
-                        cfg.n_head,
-                        cfg.p_drop_attn,
+                        cfg.dims.n_emb,
+                        cfg.dims.n_head,
+                        cfg.dims.p_drop_attn,
                         vb.pp(format!("decoder.layers.{i}")),
                     )
                 })
@@ -246,18 +224,23 @@ impl TransformerForDiffusion {
             }
         };
         Ok(Self {
-            input_emb: Linear::with_init(cfg.input_dim, cfg.n_emb, DP_INIT, vb.pp("input_emb"))?,
-            pos_emb: vb.get_with_hints((1, t, cfg.n_emb), "pos_emb", DP_INIT)?,
+            input_emb: Linear::with_init(
+                cfg.dims.input_dim,
+                cfg.dims.n_emb,
+                DP_INIT,
+                vb.pp("input_emb"),
+            )?,
+            pos_emb: vb.get_with_hints((1, t, cfg.dims.n_emb), "pos_emb", DP_INIT)?,
             body,
-            time_emb: SinusoidalPosEmb::new(cfg.n_emb, &dev)?,
+            time_emb: SinusoidalPosEmb::new(cfg.dims.n_emb, &dev)?,
             mask: if cfg.causal_attn {
                 Some(causal_mask(t, &dev)?)
             } else {
                 None
             },
-            ln_f: LayerNorm::new(cfg.n_emb, vb.pp("ln_f"))?,
-            head: Linear::with_init(cfg.n_emb, cfg.output_dim, DP_INIT, vb.pp("head"))?,
-            p_drop_emb: cfg.p_drop_emb,
+            ln_f: LayerNorm::new(cfg.dims.n_emb, vb.pp("ln_f"))?,
+            head: Linear::with_init(cfg.dims.n_emb, cfg.dims.output_dim, DP_INIT, vb.pp("head"))?,
+            p_drop_emb: cfg.dims.p_drop_emb,
         })
     }
 }

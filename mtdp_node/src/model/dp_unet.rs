@@ -15,7 +15,8 @@ use crate::Result;
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 pub struct Config {
     pub input_dim: usize,
-    /// Per-timestep local condition size (0 = none).
+    /// Per-timestep local condition size: kept for the format of diffusion_policy's argument
+    /// list; only 0 (none) is supported (obs_as_global_cond).
     #[serde(default)]
     pub local_cond_dim: usize,
     /// Flattened observation condition: n_obs_steps * per-step feature size.
@@ -328,7 +329,6 @@ pub(crate) type SecondBlockFn<'a> =
 /// diffusion_policy's `ConditionalUnet1D`. With a custom second-block builder it is MUDP's trunk.
 pub struct ConditionalUnet1D {
     pub(crate) step_encoder: StepEncoder,
-    pub(crate) local_cond_encoder: Option<(CondResBlock, CondResBlock)>,
     pub(crate) down: Vec<DownStage>,
     pub(crate) mid: Vec<CondResBlock>,
     pub(crate) up: Vec<UpStage>,
@@ -356,6 +356,13 @@ impl ConditionalUnet1D {
         if cfg.down_dims.is_empty() {
             return Err(crate::Error::config("dp_unet: down_dims must not be empty"));
         }
+        if cfg.local_cond_dim != 0 {
+            return Err(crate::Error::config(format!(
+                "dp_unet: local_cond_dim {} is not supported: only a global observation \
+                 condition (set local_cond_dim: 0)",
+                cfg.local_cond_dim
+            )));
+        }
         for &d in &cfg.down_dims {
             if d % cfg.n_groups != 0 {
                 return Err(crate::Error::config(format!(
@@ -372,17 +379,6 @@ impl ConditionalUnet1D {
         let in_out: Vec<(usize, usize)> = all_dims.windows(2).map(|w| (w[0], w[1])).collect();
         let n_res = in_out.len();
         let start_dim = cfg.down_dims[0];
-
-        let local_cond_encoder = if cfg.local_cond_dim > 0 {
-            let lvb = vb.pp("local_cond_encoder");
-            let d_out = in_out[0].1;
-            Some((
-                CondResBlock::new(cfg.local_cond_dim, d_out, cond_dim, k, g, ps, lvb.pp("0"))?,
-                CondResBlock::new(cfg.local_cond_dim, d_out, cond_dim, k, g, ps, lvb.pp("1"))?,
-            ))
-        } else {
-            None
-        };
 
         let mut down = vec![];
         for (i, &(d_in, d_out)) in in_out.iter().enumerate() {
@@ -428,7 +424,6 @@ impl ConditionalUnet1D {
         }
         Ok(Self {
             step_encoder: StepEncoder::new(dsed, vb.pp("diffusion_step_encoder"))?,
-            local_cond_encoder,
             down,
             mid,
             up,
@@ -447,13 +442,12 @@ impl ConditionalUnet1D {
         })
     }
 
-    /// Full forward with an optional local condition (B, T, local_cond_dim).
-    pub fn forward_local(
+    /// The forward pass (MUDP's too: its trunk is this network with other second blocks).
+    pub(crate) fn forward_trunk(
         &self,
         sample: &Tensor,
         timestep: &Tensor,
         cond: Option<&Tensor>,
-        local_cond: Option<&Tensor>,
         train: bool,
     ) -> Result<Tensor> {
         let b = sample.dim(0)?;
@@ -474,21 +468,10 @@ impl ConditionalUnet1D {
             }
             global = Tensor::cat(&[global, flat], 1)?;
         }
-        let mut h_local = vec![];
-        if let (Some(lc), Some((r1, r2))) = (local_cond, &self.local_cond_encoder) {
-            let lc = lc.transpose(1, 2)?.contiguous()?;
-            h_local.push(r1.forward(&lc, &global)?);
-            h_local.push(r2.forward(&lc, &global)?);
-        }
         let mut x = sample.transpose(1, 2)?.contiguous()?;
         let mut skips = vec![];
-        for (i, stage) in self.down.iter().enumerate() {
+        for stage in &self.down {
             x = stage.res.forward(&x, &global)?;
-            if i == 0 {
-                if let Some(h0) = h_local.first() {
-                    x = (x + h0)?;
-                }
-            }
             x = stage.second.forward(&x, &global, &t, cond, train)?;
             skips.push(x.clone());
             if let Some(d) = &stage.down {
@@ -504,8 +487,6 @@ impl ConditionalUnet1D {
                 .ok_or_else(|| crate::Error::input("UNet skip stack underflow"))?;
             x = Tensor::cat(&[&x, &skip], 1)?;
             x = stage.res.forward(&x, &global)?;
-            // diffusion_policy never adds the second local-condition feature (its index check
-            // is off by one); we keep that behaviour so that its checkpoints give its outputs.
             x = stage.second.forward(&x, &global, &t, cond, train)?;
             if let Some(u) = &stage.up {
                 x = u.forward_t(&x, train)?;
@@ -524,15 +505,16 @@ impl super::NoiseModel for ConditionalUnet1D {
         cond: Option<&Tensor>,
         train: bool,
     ) -> Result<Tensor> {
-        self.forward_local(sample, timestep, cond, None, train)
+        self.forward_trunk(sample, timestep, cond, train)
     }
 
     fn fast(
         &self,
         opts: &crate::fast::FastOptions,
     ) -> Result<Option<Box<dyn crate::fast::FastModel>>> {
-        Ok(crate::fast::unet::FastUnet::from(self, opts)?
-            .map(|m| Box::new(m) as Box<dyn crate::fast::FastModel>))
+        Ok(Some(Box::new(crate::fast::unet::FastUnet::from(
+            self, opts,
+        )?)))
     }
 }
 

@@ -20,10 +20,13 @@ pub mod dp_transformer;
 pub mod dp_unet;
 pub mod mtdp;
 pub mod mudp;
+pub mod transformer_dims;
 
 use candle_core::Tensor;
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
+
+pub use transformer_dims::TransformerDims;
 
 use crate::config::PolicyConfig;
 use crate::{Error, Result};
@@ -41,7 +44,7 @@ pub trait NoiseModel: Send + Sync {
     ) -> Result<Tensor>;
 
     /// A copy of the network for fast batch-1 inference ([`crate::fast`]); `None` where there
-    /// is none (a UNet with a local condition).
+    /// is none (the default).
     fn fast(
         &self,
         _opts: &crate::fast::FastOptions,
@@ -71,19 +74,84 @@ pub enum ModelConfig {
     Mudp(mudp::Config),
 }
 
-/// The family names accepted by [`ModelConfig::family_from_name`].
-pub const FAMILIES: &[&str] = &["dp_transformer", "dp_unet", "mtdp", "dp_dit", "mudp"];
+/// The model families: the one list that configs, presets, the CLI and error messages learn
+/// the families from. A new family is a variant here, one in [`ModelConfig`] and its
+/// `model/<family>.rs`; every `match` over this enum then says what else it needs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Family {
+    DpTransformer,
+    DpUnet,
+    Mtdp,
+    DpDit,
+    Mudp,
+}
+
+impl Family {
+    pub const ALL: [Family; 5] = [
+        Family::DpTransformer,
+        Family::DpUnet,
+        Family::Mtdp,
+        Family::DpDit,
+        Family::Mudp,
+    ];
+
+    /// The name configs use (the `family:` tag of a [`ModelConfig`]).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::DpTransformer => "dp_transformer",
+            Self::DpUnet => "dp_unet",
+            Self::Mtdp => "mtdp",
+            Self::DpDit => "dp_dit",
+            Self::Mudp => "mudp",
+        }
+    }
+
+    /// Whether the family takes a Modulated Attention [`mtdp::Variant`] (`mtdp:<variant>`).
+    pub fn has_variants(self) -> bool {
+        matches!(self, Self::Mtdp)
+    }
+
+    /// The names, comma-separated (for error messages and help texts).
+    pub fn names() -> String {
+        Self::ALL.map(Self::name).join(", ")
+    }
+}
+
+impl std::fmt::Display for Family {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Family {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        Self::ALL
+            .into_iter()
+            .find(|f| f.name() == s)
+            .ok_or_else(|| Error::Unknown {
+                kind: "model family",
+                name: s.into(),
+                expected: Self::names(),
+            })
+    }
+}
 
 impl ModelConfig {
+    /// The family.
+    pub fn kind(&self) -> Family {
+        match self {
+            Self::DpTransformer(_) => Family::DpTransformer,
+            Self::DpUnet(_) => Family::DpUnet,
+            Self::Mtdp(_) => Family::Mtdp,
+            Self::DpDit(_) => Family::DpDit,
+            Self::Mudp(_) => Family::Mudp,
+        }
+    }
+
     /// The family name as written in configs (`mtdp`, `dp_unet`, ...).
     pub fn family(&self) -> &'static str {
-        match self {
-            Self::DpTransformer(_) => "dp_transformer",
-            Self::DpUnet(_) => "dp_unet",
-            Self::Mtdp(_) => "mtdp",
-            Self::DpDit(_) => "dp_dit",
-            Self::Mudp(_) => "mudp",
-        }
+        self.kind().name()
     }
 
     /// The variant (MTDP only), e.g. `m_self_attention`.
@@ -146,23 +214,13 @@ impl ModelConfig {
     /// (action input dim, per-step cond dim, horizon if fixed, To if fixed).
     fn io_dims(&self) -> (usize, usize, Option<usize>, Option<usize>) {
         match self {
-            Self::DpTransformer(c) => (
-                c.input_dim,
-                c.cond_dim,
-                Some(c.horizon),
-                Some(c.n_obs_steps),
-            ),
-            Self::Mtdp(c) => (
-                c.input_dim,
-                c.cond_dim,
-                Some(c.horizon),
-                Some(c.n_obs_steps),
-            ),
-            Self::DpDit(c) => (
-                c.input_dim,
-                c.cond_dim,
-                Some(c.horizon),
-                Some(c.n_obs_steps),
+            Self::DpTransformer(dp_transformer::Config { dims: d, .. })
+            | Self::Mtdp(mtdp::Config { dims: d, .. })
+            | Self::DpDit(dp_dit::Config { dims: d }) => (
+                d.input_dim,
+                d.cond_dim,
+                Some(d.horizon),
+                Some(d.n_obs_steps),
             ),
             Self::DpUnet(c) => (
                 c.input_dim,
@@ -197,4 +255,29 @@ pub(crate) fn timesteps_f32(timestep: &Tensor, batch: usize) -> Result<Tensor> {
     } else {
         t
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The family names of [`Family`] are the `family:` tags serde reads and writes.
+    #[test]
+    fn family_names_are_the_config_tags() {
+        for f in Family::ALL {
+            let cfg = crate::presets::model_config("pusht-lowdim", f.name()).unwrap();
+            assert_eq!(cfg.kind(), f);
+            let yaml = serde_yaml::to_string(&cfg).unwrap();
+            assert!(
+                yaml.starts_with(&format!("family: {}\n", f.name())),
+                "{yaml}"
+            );
+            assert_eq!(f.name().parse::<Family>().unwrap(), f);
+        }
+        let e = "unet".parse::<Family>().unwrap_err().to_string();
+        assert!(
+            e.contains("dp_transformer, dp_unet, mtdp, dp_dit, mudp"),
+            "{e}"
+        );
+    }
 }

@@ -5,72 +5,20 @@ use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 use super::dp_transformer::{CondPath, CondPathConfig};
+use super::transformer_dims::TransformerDims;
 use crate::nn::modulation::{modulate, AdaLnZero, ModulatedBlock};
 use crate::nn::transformer::{causal_mask, memory_mask};
 use crate::nn::{dropout, LayerNorm, Linear, DP_INIT};
 use crate::Result;
 
-/// The four Modulated Attention variants of the paper (Fig. 2).
-#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum Variant {
-    /// (a) modulated self-attention + FFN, plain cross-attention (the paper's choice).
-    #[default]
-    MSelfAttention,
-    /// (b) plain self-attention, modulated cross-attention + FFN.
-    MCrossAttention,
-    /// (c) modulated self-attention + FFN, no cross-attention (DiT block).
-    DitSelfAttention,
-    /// (d) modulated cross-attention + FFN, no self-attention.
-    DitCrossAttention,
-}
-
-impl Variant {
-    pub const ALL: [Variant; 4] = [
-        Variant::MSelfAttention,
-        Variant::MCrossAttention,
-        Variant::DitSelfAttention,
-        Variant::DitCrossAttention,
-    ];
-    pub fn name(&self) -> &'static str {
-        match self {
-            Variant::MSelfAttention => "m_self_attention",
-            Variant::MCrossAttention => "m_cross_attention",
-            Variant::DitSelfAttention => "dit_self_attention",
-            Variant::DitCrossAttention => "dit_cross_attention",
-        }
-    }
-}
-
-impl std::str::FromStr for Variant {
-    type Err = crate::Error;
-    fn from_str(s: &str) -> Result<Self> {
-        Variant::ALL
-            .into_iter()
-            .find(|v| v.name() == s)
-            .ok_or_else(|| crate::Error::Unknown {
-                kind: "MTDP variant",
-                name: s.into(),
-                expected: Variant::ALL.map(|v| v.name()).join(", "),
-            })
-    }
-}
+/// The Modulated Attention variant of an MTDP block (defined with the modulation code).
+pub use crate::nn::modulation::Variant;
 
 /// MTDP: DP-Transformer's arguments plus the variant.
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 pub struct Config {
-    pub input_dim: usize,
-    pub output_dim: usize,
-    pub horizon: usize,
-    pub n_obs_steps: usize,
-    pub cond_dim: usize,
-    pub n_layer: usize,
-    pub n_head: usize,
-    pub n_emb: usize,
-    #[serde(default)]
-    pub p_drop_emb: f64,
-    #[serde(default)]
-    pub p_drop_attn: f64,
+    #[serde(flatten)]
+    pub dims: TransformerDims,
     #[serde(default)]
     pub causal_attn: bool,
     #[serde(default)]
@@ -133,54 +81,54 @@ pub struct Mtdp {
 
 impl Mtdp {
     pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
-        let n = cfg.n_emb;
-        let t = cfg.horizon;
-        let t_cond = 1 + if cfg.cond_dim > 0 { cfg.n_obs_steps } else { 0 };
+        let n = cfg.dims.n_emb;
+        let t = cfg.dims.horizon;
+        let t_cond = cfg.dims.memory_tokens();
         let dev = vb.device().clone();
         let cond = CondPath::new(
             &CondPathConfig {
                 n_emb: n,
-                n_head: cfg.n_head,
-                cond_dim: cfg.cond_dim,
+                n_head: cfg.dims.n_head,
+                cond_dim: cfg.dims.cond_dim,
                 t_cond,
                 n_cond_layers: cfg.n_cond_layers,
-                p_drop_emb: cfg.p_drop_emb,
-                p_drop_attn: cfg.p_drop_attn,
+                p_drop_emb: cfg.dims.p_drop_emb,
+                p_drop_attn: cfg.dims.p_drop_attn,
             },
             &vb,
         )?;
-        let blocks = (0..cfg.n_layer)
+        let blocks = (0..cfg.dims.n_layer)
             .map(|i| {
                 ModulatedBlock::new(
                     cfg.variant,
                     n,
-                    cfg.n_head,
+                    cfg.dims.n_head,
                     n,
                     4 * n,
-                    cfg.p_drop_attn,
+                    cfg.dims.p_drop_attn,
                     vb.pp(format!("decoder.layers.{i}")),
                 )
             })
             .collect::<Result<_>>()?;
         Ok(Self {
-            input_emb: Linear::with_init(cfg.input_dim, n, DP_INIT, vb.pp("input_emb"))?,
+            input_emb: Linear::with_init(cfg.dims.input_dim, n, DP_INIT, vb.pp("input_emb"))?,
             pos_emb: vb.get_with_hints((1, t, n), "pos_emb", DP_INIT)?,
             cond,
             cond_proj: Linear::with_init(t_cond * n, n, DP_INIT, vb.pp("cond_proj"))?,
             blocks,
-            final_layer: ModulatedHead::new(n, n, cfg.output_dim, false, &vb)?,
+            final_layer: ModulatedHead::new(n, n, cfg.dims.output_dim, false, &vb)?,
             mask: if cfg.causal_attn {
                 Some(causal_mask(t, &dev)?)
             } else {
                 None
             },
-            memory_mask: if cfg.causal_attn && cfg.cond_dim > 0 {
+            memory_mask: if cfg.causal_attn && cfg.dims.cond_dim > 0 {
                 Some(memory_mask(t, t_cond, &dev)?)
             } else {
                 None
             },
             t_cond,
-            p_drop_emb: cfg.p_drop_emb,
+            p_drop_emb: cfg.dims.p_drop_emb,
         })
     }
 
@@ -196,11 +144,6 @@ impl Mtdp {
         let c = self.cond_proj.forward(&memory.reshape((b, ()))?)?;
         debug_assert_eq!(memory.dim(1)?, self.t_cond);
         Ok((memory, c))
-    }
-
-    /// The blocks (exposed for tests of the identity-at-init property).
-    pub fn blocks(&self) -> &[ModulatedBlock] {
-        &self.blocks
     }
 }
 

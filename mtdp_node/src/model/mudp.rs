@@ -5,8 +5,8 @@ use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 use super::dp_unet::{ConditionalUnet1D, StageBlock};
-use super::mtdp::Variant;
 use crate::nn::modulation::ModulatedBlock;
+use crate::nn::modulation::Variant;
 use crate::nn::{Linear, DP_INIT};
 use crate::Result;
 
@@ -185,7 +185,7 @@ impl super::NoiseModel for Mudp {
         cond: Option<&Tensor>,
         train: bool,
     ) -> Result<Tensor> {
-        self.unet.forward_local(sample, timestep, cond, None, train)
+        self.unet.forward_trunk(sample, timestep, cond, train)
     }
 
     fn fast(

@@ -10,12 +10,58 @@
 
 use candle_core::Tensor;
 use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
 
 use super::attention::MultiheadAttention;
 use super::transformer::FeedForward;
 use super::{dropout, silu, LayerNorm, Linear};
-use crate::model::mtdp::Variant;
 use crate::Result;
+
+/// The four Modulated Attention variants of the paper (Fig. 2).
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Variant {
+    /// (a) modulated self-attention + FFN, plain cross-attention (the paper's choice).
+    #[default]
+    MSelfAttention,
+    /// (b) plain self-attention, modulated cross-attention + FFN.
+    MCrossAttention,
+    /// (c) modulated self-attention + FFN, no cross-attention (DiT block).
+    DitSelfAttention,
+    /// (d) modulated cross-attention + FFN, no self-attention.
+    DitCrossAttention,
+}
+
+impl Variant {
+    pub const ALL: [Variant; 4] = [
+        Variant::MSelfAttention,
+        Variant::MCrossAttention,
+        Variant::DitSelfAttention,
+        Variant::DitCrossAttention,
+    ];
+    pub fn name(&self) -> &'static str {
+        match self {
+            Variant::MSelfAttention => "m_self_attention",
+            Variant::MCrossAttention => "m_cross_attention",
+            Variant::DitSelfAttention => "dit_self_attention",
+            Variant::DitCrossAttention => "dit_cross_attention",
+        }
+    }
+}
+
+impl std::str::FromStr for Variant {
+    type Err = crate::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        Variant::ALL
+            .into_iter()
+            .find(|v| v.name() == s)
+            .ok_or_else(|| crate::Error::Unknown {
+                kind: "MTDP variant",
+                name: s.into(),
+                expected: Variant::ALL.map(|v| v.name()).join(", "),
+            })
+    }
+}
 
 /// `x * (1 + scale) + shift`, with `shift`, `scale` (B, N) broadcast over the tokens of `x` (B, L, N).
 pub fn modulate(x: &Tensor, shift: &Tensor, scale: &Tensor) -> Result<Tensor> {

@@ -662,6 +662,9 @@ pub fn start(
         let frame = params.action_frame_id.clone();
         let lg = log.clone();
         let (sh, ck, seed) = (shared.clone(), clock.clone(), params.seed);
+        let schedule = worker::Schedule {
+            sim_inference_s: params.sim_inference_time_s,
+        };
         let publish = Box::new(move |c: &worker::Chunk| -> anyhow::Result<()> {
             let traj = chunk_to_trajectory(
                 &c.actions,
@@ -676,7 +679,7 @@ pub fn start(
         let on_error = Box::new(move |m: &str| lg.log(LogLevel::Error, "worker", m));
         std::thread::Builder::new()
             .name("inference".into())
-            .spawn(move || worker::run(sh, ck, wl, seed, publish, on_error))?;
+            .spawn(move || worker::run(sh, ck, wl, schedule, seed, publish, on_error))?;
     }
 
     // diagnostics

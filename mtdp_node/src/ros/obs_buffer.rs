@@ -119,6 +119,13 @@ impl ObsBuffer {
             .collect()
     }
 
+    /// Whether a sample of the anchor source stamped after `t_ns` is in.
+    pub fn has_anchor_after(&self, t_ns: i64) -> bool {
+        self.sources[self.anchor]
+            .back()
+            .is_some_and(|s| s.stamp_ns > t_ns)
+    }
+
     /// The `To` newest complete steps at time `now_ns`.
     pub fn window(&self, now_ns: i64) -> Result<Window, NotReady> {
         self.window_until(now_ns, i64::MAX)

@@ -124,6 +124,8 @@ pub struct NodeParams {
     pub use_sim_time: bool,
     /// Configure and activate at start (the lifecycle's transitions otherwise).
     pub autostart: bool,
+    /// Under sim time, the inference time chained chunks assume (`None`: measured).
+    pub sim_inference_time_s: Option<f64>,
     /// `action_min`, `action_max`, `max_action_delta`, `action_limit_mode`.
     pub limits: ActionLimits,
 }
@@ -453,6 +455,14 @@ pub const PARAMS: &[ParamDoc] = &[
         "",
         "read every time from /clock (rosgraph_msgs/Clock)",
     ),
+    param(
+        "sim_inference_time_s",
+        Double,
+        "-1 (measured)",
+        false,
+        ">= 0, or < 0: measured",
+        "under use_sim_time: the inference time chained chunks are scheduled with (0: each chunk sees its first action's step; load-independent evaluations)",
+    ),
 ];
 
 /// The descriptor of `name`.
@@ -705,6 +715,16 @@ impl NodeParams {
         let keep_reference_network = r.boolean("keep_reference_network")?.unwrap_or(false);
         let use_sim_time = r.boolean("use_sim_time")?.unwrap_or(false);
         let autostart = r.boolean("autostart")?.unwrap_or(true);
+        let sim_inference_time_s = match r.float("sim_inference_time_s")? {
+            Some(v) if !v.is_finite() => {
+                return Err(perr(
+                    "sim_inference_time_s",
+                    format!("must be a number (< 0: measured), got {v}"),
+                ))
+            }
+            Some(v) if v >= 0.0 => Some(v),
+            _ => None,
+        };
         let limits = ActionLimits {
             min: r.floats("action_min")?.unwrap_or_default(),
             max: r.floats("action_max")?.unwrap_or_default(),
@@ -725,6 +745,7 @@ impl NodeParams {
             keep_reference_network,
             use_sim_time,
             autostart,
+            sim_inference_time_s,
             limits,
             reset_service_mapping,
             checkpoint,
@@ -851,6 +872,10 @@ impl NodeParams {
             ),
             ("use_sim_time", P::Boolean(self.use_sim_time)),
             ("autostart", P::Boolean(self.autostart)),
+            (
+                "sim_inference_time_s",
+                P::Double(self.sim_inference_time_s.unwrap_or(-1.0)),
+            ),
             ("action_min", P::DoubleArray(self.limits.min.clone())),
             ("action_max", P::DoubleArray(self.limits.max.clone())),
             (

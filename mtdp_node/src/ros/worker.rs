@@ -13,7 +13,11 @@
 //! All of it runs on the node's [`NodeClock`]. Under sim time a chained chunk sees the
 //! observations stamped up to the moment real time would have started it (its start time, or
 //! the previous chunk's publication if later), however far the clock has jumped since: a
-//! lockstep simulator gets the schedule of real time.
+//! lockstep simulator gets the schedule of real time. That schedule still follows the
+//! *measured* inference time, so a loaded machine starts chunks earlier and shows them older
+//! observations; [`Schedule::sim_inference_s`] fixes the assumed inference time in sim time
+//! instead (0: every chunk sees the observation of its first action's step, diffusion_policy's
+//! evaluation protocol), which makes a lockstep evaluation independent of the machine's load.
 
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -156,6 +160,18 @@ impl Shared {
     }
 }
 
+/// How chained chunks are scheduled.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Schedule {
+    /// Under sim time: the inference time (s) a chained chunk's start assumes instead of the
+    /// measured one. `None`: measured (1.5 x p90 + 10 ms), as in real time.
+    pub sim_inference_s: Option<f64>,
+}
+
+/// Under sim time, how long (wall time) a chained chunk waits for the observation of the step
+/// at its cutoff (the bridge publishes it with the clock, on other topics that may arrive later).
+const SIM_STEP_WAIT: Duration = Duration::from_millis(500);
+
 /// Publishes a chunk (the DDS side).
 pub type PublishFn = Box<dyn FnMut(&Chunk) -> anyhow::Result<()> + Send>;
 
@@ -166,6 +182,7 @@ pub fn run(
     shared: Arc<Shared>,
     clock: Arc<NodeClock>,
     layout: WindowLayout,
+    schedule: Schedule,
     seed: u64,
     mut publish: PublishFn,
     mut on_error: Box<dyn FnMut(&str) + Send>,
@@ -177,6 +194,8 @@ pub fn run(
     let mut free_at = i64::MIN;
     // the last action published (the change bound of the safety limits starts from it)
     let mut last_action: Option<Vec<f32>> = None;
+    // since when the current chained chunk waits for its cutoff step's observations
+    let mut waited: Option<std::time::Instant> = None;
     while !shared.shutdown.load(Ordering::Relaxed) {
         if !shared.active.load(Ordering::Relaxed) {
             // inactive (lifecycle): the chain ends, the next activation starts a new one
@@ -201,12 +220,16 @@ pub fn run(
                 last_action = None;
             }
         }
+        let period_now = shared.live.lock().period_ns();
         if let Some(b) = boundary {
-            let est = {
-                let st = shared.stats.lock();
-                quantile(&st.inference_s, 0.9).unwrap_or(0.0)
+            let lead = match schedule.sim_inference_s {
+                Some(s) if clock.is_simulated() => (s * 1e9) as i64,
+                _ => {
+                    let st = shared.stats.lock();
+                    let est = quantile(&st.inference_s, 0.9).unwrap_or(0.0);
+                    (est * 1.5 * 1e9) as i64 + 10_000_000
+                }
             };
-            let lead = (est * 1.5 * 1e9) as i64 + 10_000_000;
             let start_at = b - lead;
             if now < start_at {
                 clock.wait_until(start_at, Duration::from_millis(20));
@@ -225,6 +248,19 @@ pub fn run(
                 last_action = None;
             }
             match buf.window_until(now, cutoff) {
+                // under sim time the step real time would have had at the cutoff is awaited
+                // (for a while): the clock can arrive before that step's observations. A
+                // newer step already in says that one was lost: no wait then.
+                Ok(w)
+                    if cutoff != i64::MAX
+                        && w.newest_stamp_ns <= cutoff - period_now
+                        && !buf.has_anchor_after(cutoff)
+                        && waited.get_or_insert_with(std::time::Instant::now).elapsed()
+                            < SIM_STEP_WAIT =>
+                {
+                    shared.wake.wait_for(&mut buf, Duration::from_millis(5));
+                    continue;
+                }
                 Ok(w) => w,
                 Err(nr) => {
                     if boundary.is_some_and(|b| now > b) {
@@ -237,6 +273,7 @@ pub fn run(
                 }
             }
         };
+        waited = None;
         shared.stats.lock().not_ready = None;
         let obs = layout.assemble(&window);
         let live = shared.live.lock().clone();
@@ -418,6 +455,7 @@ mod tests {
                     n_cameras: 0,
                     has_low_dim: true,
                 },
+                Schedule::default(),
                 0,
                 Box::new(move |c| {
                     o2.lock().push(c.clone());
@@ -467,11 +505,12 @@ mod tests {
         assert!(stats.overruns as usize >= chunks.len() - 2, "{stats:?}");
     }
 
-    /// Under sim time a lockstep simulator (it steps only when it holds an action for the
-    /// step) gets contiguous chunks, each stamped on its boundary, however slow inference is
-    /// against the control period: the schedule of real time, without its overruns.
-    #[test]
-    fn sim_time_lockstep_has_no_overruns() {
+    /// Runs a lockstep simulator (it steps only when it holds an action for the step) for 16
+    /// steps of 20 ms against a worker with Ta = 2 whose inference takes 60 ms of wall time;
+    /// `clock_first`: each step's clock is published 10 ms before its observation (the order
+    /// in which different topics can arrive). Returns the chunks, the worker's stats and how
+    /// often the simulator waited in vain.
+    fn lockstep(schedule: Schedule, clock_first: bool) -> (Vec<Chunk>, Stats, usize) {
         let (ta, period) = (2usize, 20_000_000i64);
         let shared = Shared::new(ObsBuffer::new(1, 0, 2, 0.005, 0.5), live(ta, period));
         let clock = Arc::new(NodeClock::simulated());
@@ -492,6 +531,7 @@ mod tests {
                     n_cameras: 0,
                     has_low_dim: true,
                 },
+                schedule,
                 0,
                 Box::new(move |c| {
                     o2.lock().push(c.clone());
@@ -505,11 +545,13 @@ mod tests {
                 .iter()
                 .any(|c| c.stamp_ns <= t && t < c.stamp_ns + ta as i64 * period)
         };
-        let t0 = 1_000_000_000i64;
         let mut waited_out = 0;
         for k in 0..16i64 {
-            let t = t0 + k * period;
-            clock.set(t);
+            let t = T0 + k * period;
+            if clock_first {
+                clock.set(t);
+                std::thread::sleep(Duration::from_millis(10));
+            }
             shared
                 .buffer
                 .lock()
@@ -523,6 +565,9 @@ mod tests {
                 )
                 .unwrap();
             shared.wake.notify_all();
+            if !clock_first {
+                clock.set(t);
+            }
             // from the second step on (To = 2), step only with an action for this step
             let deadline = std::time::Instant::now() + Duration::from_secs(5);
             while k >= 1 && !covered(t) {
@@ -537,18 +582,56 @@ mod tests {
         worker.join().unwrap();
         let chunks = out.lock().clone();
         let stats = shared.stats.lock().clone();
+        (chunks, stats, waited_out)
+    }
+
+    const T0: i64 = 1_000_000_000;
+
+    /// Under sim time a lockstep simulator gets contiguous chunks, each stamped on its
+    /// boundary, however slow inference is against the control period: the schedule of real
+    /// time, without its overruns.
+    #[test]
+    fn sim_time_lockstep_has_no_overruns() {
+        let (chunks, stats, waited_out) = lockstep(Schedule::default(), false);
+        let (ta, period) = (2i64, 20_000_000i64);
         assert_eq!(waited_out, 0, "the simulator waited in vain: {stats:?}");
         assert_eq!(stats.overruns, 0, "{stats:?}");
         assert!(chunks.len() >= 7, "{} chunks", chunks.len());
         // the first chunk starts at the second step, every later one on its boundary
-        assert_eq!(chunks[0].stamp_ns, t0 + period);
+        assert_eq!(chunks[0].stamp_ns, T0 + period);
         assert!(chunks
             .windows(2)
-            .all(|w| w[1].stamp_ns - w[0].stamp_ns == ta as i64 * period));
+            .all(|w| w[1].stamp_ns - w[0].stamp_ns == ta * period));
         // inference (60 ms) outlasts a chunk (40 ms): as in real time, the next chunk starts
         // at once, from the observations of that moment (never older ones)
         assert!(chunks
             .windows(2)
             .all(|w| w[1].actions[0] >= w[0].actions[0]));
+    }
+
+    /// With the inference time fixed in sim time (0), every chunk is computed from exactly the
+    /// observations of the steps up to its first action's, whatever the wall-time inference
+    /// takes and even when the clock arrives before the step's observation: the chunks depend
+    /// on sim time only.
+    #[test]
+    fn fixed_sim_inference_time_makes_lockstep_chunks_load_independent() {
+        let schedule = Schedule {
+            sim_inference_s: Some(0.0),
+        };
+        for clock_first in [false, true] {
+            let (chunks, stats, waited_out) = lockstep(schedule, clock_first);
+            assert_eq!(waited_out, 0, "clock first {clock_first}: {stats:?}");
+            assert_eq!(chunks.len(), 8, "clock first {clock_first}: {chunks:?}");
+            for (j, c) in chunks.iter().enumerate() {
+                // stamped on step k = 1 + 2j, from the observations k - 1 and k (To = 2)
+                let k = 1 + 2 * j as i64;
+                assert_eq!(c.stamp_ns, T0 + k * 20_000_000, "chunk {j}");
+                assert_eq!(
+                    c.actions[0],
+                    (2 * k - 1) as f32,
+                    "chunk {j}, clock first {clock_first}"
+                );
+            }
+        }
     }
 }

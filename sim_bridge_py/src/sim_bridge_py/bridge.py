@@ -178,18 +178,21 @@ class StepTrace:
     every step it ran): `wall_ns` (`time.time_ns()` once the step's action is chosen), `stamp_ns`
     (the step's stamp), `episode`, `step` (index in the episode), `held` (no action: hold still),
     `chunk_stamp_ns` / `chunk_frame_id` (header of the chunk the executed action came from, or
-    null)."""
+    null), `action` (the action executed, null when held)."""
 
     def __init__(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
         self._f: IO[str] | None = open(path, "w")  # noqa: SIM115 - closed by close()
 
-    def record(self, stamp_ns: int, episode: int, step: int, held: bool, chunk: tuple[int, str] | None) -> None:
+    def record(self, stamp_ns: int, episode: int, step: int, action: FloatArray | None,
+               chunk: tuple[int, str] | None) -> None:
         if self._f is None:
             return
-        line = {"wall_ns": time.time_ns(), "stamp_ns": stamp_ns, "episode": episode, "step": step, "held": held,
-                "chunk_stamp_ns": chunk[0] if chunk else None, "chunk_frame_id": chunk[1] if chunk else None}
+        line = {"wall_ns": time.time_ns(), "stamp_ns": stamp_ns, "episode": episode, "step": step,
+                "held": action is None, "chunk_stamp_ns": chunk[0] if chunk else None,
+                "chunk_frame_id": chunk[1] if chunk else None,
+                "action": None if action is None else [float(v) for v in action]}
         self._f.write(json.dumps(line) + "\n")
         self._f.flush()
 
@@ -247,7 +250,7 @@ def run_episode(
         if trace is not None:
             source = getattr(policy, "executed_chunk", None)
             chunk = source() if source is not None and action is not None else None
-            trace.record(stamp, episode, steps, action is None, chunk)
+            trace.record(stamp, episode, steps, action, chunk)
         if action is None:
             action = env.hold_action()
             held += 1

@@ -272,7 +272,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-reset", action="store_true", help="do not call the node's reset service")
     p.add_argument("--trace", default=None, metavar="FILE",
                    help="JSON lines, one per control step: wall_ns, stamp_ns, episode, step, held, chunk_stamp_ns "
-                        "and chunk_frame_id of the executed action's chunk (null when held)")
+                        "and chunk_frame_id of the executed action's chunk (null when held), action (null when held)")
     p.set_defaults(func=cmd_run)
 
     p = sp.add_parser("expert-eval", help="success rate of the scripted expert (no DDS)")
