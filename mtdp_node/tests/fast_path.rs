@@ -5,22 +5,18 @@
 //! DDPM / DDIM chunks, with one and with two threads; and half-precision weights stay within
 //! their stated error.
 
+mod common;
+
 use std::collections::BTreeMap;
 
 use candle_core::{Device, Tensor};
+use common::max_abs_slice;
 use mtdp::config::PolicyConfig;
 use mtdp::diffusion::{SamplerKind, SamplerSpec, TimestepSpacing};
 use mtdp::fast::{FastOptions, WeightPrecision};
 use mtdp::model::ModelConfig;
 use mtdp::normalizer::{Affine, LinearNormalizer};
 use mtdp::policy::{randn, Policy, PredictOptions};
-
-fn max_abs(a: &[f32], b: &[f32]) -> f32 {
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0f32, f32::max)
-}
 
 /// A policy of `cfg` with every weight drawn from N(0, 0.1^2) (biases included).
 fn random_policy(cfg: PolicyConfig, seed: u64, threads: usize) -> Policy {
@@ -129,7 +125,7 @@ fn fast_forward_matches_candle_for_every_family() {
                 let xv = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
                 session.forward(&xv, t as f32, &mut got).unwrap();
                 let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
-                let err = max_abs(&got, &want);
+                let err = max_abs_slice(&got, &want);
                 assert!(
                     err <= 2e-5 * scale,
                     "{name}, {threads} thread(s), t={t}: max abs error {err} (output scale {scale})"
@@ -166,7 +162,7 @@ fn fast_chunks_match_candle_chunks() {
                 .unwrap());
             let a = fast.flatten_all().unwrap().to_vec1::<f32>().unwrap();
             let b = slow.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-            let err = max_abs(&a, &b);
+            let err = max_abs_slice(&a, &b);
             assert!(
                 err <= 1e-4,
                 "{name} {kind:?} {steps}: chunks differ by {err}"
@@ -218,7 +214,7 @@ fn half_precision_weights_stay_close() {
             .forward(&xv, 40.0, &mut got)
             .unwrap();
         let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
-        let err = max_abs(&got, &want);
+        let err = max_abs_slice(&got, &want);
         assert!(
             err <= 5e-3 * scale,
             "{model}: f16 forward error {err} (scale {scale})"
@@ -241,7 +237,7 @@ fn half_precision_weights_stay_close() {
         let a = policy.sample_actions(&cond, &po).unwrap().action_pred;
         policy.disable_fast_path();
         let b = policy.sample_actions(&cond, &po).unwrap().action_pred;
-        let err = max_abs(
+        let err = max_abs_slice(
             &a.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
             &b.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
         );
@@ -288,7 +284,7 @@ fn releasing_the_candle_network_keeps_batch_one_serving() {
     policy.release_reference_network().unwrap();
     assert!(policy.reference_released());
     let after = policy.sample_actions(&cond, &po).unwrap().action_pred;
-    let d = max_abs(
+    let d = max_abs_slice(
         &before.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
         &after.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
     );
@@ -342,7 +338,7 @@ fn every_kernel_isa_matches_candle() {
             };
             assert!(policy.enable_fast_path(Some(fast)).unwrap());
             let a = policy.sample_actions(&cond, &opts).unwrap().action_pred;
-            let err = max_abs(&a.flatten_all().unwrap().to_vec1::<f32>().unwrap(), &b);
+            let err = max_abs_slice(&a.flatten_all().unwrap().to_vec1::<f32>().unwrap(), &b);
             assert!(err <= 1e-4, "{name} [{isa:?}]: chunks differ by {err}");
         }
         let off = FastOptions {

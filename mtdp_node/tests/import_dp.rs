@@ -1,9 +1,12 @@
 //! Importing real diffusion_policy workspace checkpoints (tests/fixtures/*.ckpt).
 
+mod common;
+
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
+use common::max_abs;
 use mtdp::checkpoint::{strict_var_builder, Checkpoint, StrictWeights};
 use mtdp::diffusion::{BetaSchedule, PredictionType, SamplerKind, SamplerSpec, TimestepSpacing};
 use mtdp::import_dp::{convert, import_dp_checkpoint, mapping};
@@ -367,20 +370,6 @@ fn reference_ddim(
         x = ((x0 * a_prev.sqrt()).unwrap() + (eps * (1.0 - a_prev).sqrt()).unwrap()).unwrap();
     }
     x
-}
-
-fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims());
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
 }
 
 /// The library's sampler (`mtdp::diffusion`) over the imported schedule.

@@ -2,22 +2,20 @@
 //! loopback DDS: a ros2-client peer publishes PushT low-dim joint states at 10 Hz.
 //!
 //! Checks: chunks of Ta points x action dim, finite, 1/rate apart, contiguous; parameters read
-//! back through the rcl_interfaces services; `~/reset` clears the history; the latency
-//! benchmark (ignored by default, see the function) measures observation in -> chunk out.
+//! back through the rcl_interfaces services; `~/reset` clears the history. (Observation in ->
+//! chunk out latency: `cargo bench -p mtdp_node --bench ros_latency`.)
 //!
 //! Checkpoints come from `mtdp init --model <family> --preset <preset>`.
 
 mod ros_common;
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::time::{Duration, Instant};
 
 use ros2_client::ParameterValue;
 
 use msg_bridge::msg::sensor_msgs::JointState;
 use msg_bridge::msg::std_srvs::{TriggerRequest, TriggerResponse};
-use msg_bridge::msg::trajectory_msgs::JointTrajectory;
 use ros_common::*;
 
 fn kp_names() -> Vec<String> {
@@ -26,53 +24,6 @@ fn kp_names() -> Vec<String> {
         .collect();
     v.extend(["agent_x".to_string(), "agent_y".to_string()]);
     v
-}
-
-fn tmpdir(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("mtdp_ros_node_{}_{tag}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-/// `mtdp init --model <model> --preset <preset>` into `dir`.
-fn make_checkpoint(dir: &Path, model: &str, preset: &str) -> PathBuf {
-    let p = dir.join(format!("{}_{preset}.safetensors", model.replace(':', "_")));
-    let out = Command::new(env!("CARGO_BIN_EXE_mtdp"))
-        .args([
-            "init", "--model", model, "--preset", preset, "--seed", "0", "--output",
-        ])
-        .arg(&p)
-        .output()
-        .expect("run mtdp init");
-    assert!(
-        out.status.success(),
-        "mtdp init failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    p
-}
-
-/// A node serving `params` on `domain`, and the test's peer there with what every test here
-/// starts from: the action chunks it receives and a `/joint_states` publisher.
-struct Served {
-    peer: Peer,
-    chunks: Log<JointTrajectory>,
-    js: ros2_client::Publisher<JointState>,
-    /// Last: fields drop in order, so the node is stopped after the peer is gone.
-    _node: NodeProc,
-}
-
-fn serve(domain: u16, params: &Path) -> Served {
-    let node = spawn_node_binary(domain, params);
-    let mut peer = Peer::new(domain);
-    let chunks = peer.collect::<JointTrajectory>("/mtdp_node/action_chunk", reliable(10));
-    let js = peer.publisher::<JointState>("/joint_states", best_effort(10));
-    Served {
-        peer,
-        chunks,
-        js,
-        _node: node,
-    }
 }
 
 fn write_params(dir: &Path, ckpt: &Path, extra: &str) -> PathBuf {
@@ -222,75 +173,4 @@ fn ros_node_serves_mudp_with_half_precision_weights() {
             ParameterValue::Integer(1)
         ]
     );
-}
-
-/// Observation in -> chunk out, end to end over DDS: reset, publish To = 2 steps, time from
-/// publishing the second to receiving the chunk; repeated. Prints p50 / p99.
-/// `MTDP_BENCH_MODELS="dp_transformer mtdp" MTDP_BENCH_PRESET=paper-image cargo test -p
-/// mtdp_node --test ros_node -- --ignored --nocapture` (release builds: add `--release`).
-#[test]
-#[ignore = "benchmark"]
-fn ros_node_latency_benchmark() {
-    let models =
-        std::env::var("MTDP_BENCH_MODELS").unwrap_or_else(|_| "dp_transformer mtdp".into());
-    let preset = std::env::var("MTDP_BENCH_PRESET").unwrap_or_else(|_| "paper-image".into());
-    let reps: usize = std::env::var("MTDP_BENCH_REPS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(30);
-    for (k, model) in models.split_whitespace().enumerate() {
-        let dir = tmpdir(&format!("bench{k}"));
-        let ckpt = make_checkpoint(&dir, model, &preset);
-        let cfg_dim = if preset == "paper-image" { 66 } else { 20 };
-        let names: Vec<String> = (0..cfg_dim).map(|i| format!("q{i}")).collect();
-        let p = dir.join("node.yaml");
-        std::fs::write(
-            &p,
-            format!(
-                "/**:\n  ros__parameters:\n    checkpoint: {}\n    sampler: ddim\n    num_inference_steps: 10\n    proprio_joint_names: [{}]\n    action_joint_names: [action_x, action_y]\n",
-                ckpt.display(),
-                names.join(", ")
-            ),
-        )
-        .unwrap();
-        let mut s = serve(domain_for(40 + k as u32), &p);
-        let nm: Vec<&str> = names.iter().map(String::as_str).collect();
-        let mut lat = Vec::new();
-        for rep in 0..reps + 3 {
-            let _: Option<TriggerResponse> = s.peer.call(
-                "/mtdp_node/reset",
-                "std_srvs",
-                "Trigger",
-                TriggerRequest::default(),
-                Duration::from_secs(5),
-            );
-            let n0 = s.chunks.lock().len();
-            s.js.publish(joints(now_ns(), &nm, &vec![0.1; cfg_dim]))
-                .unwrap();
-            std::thread::sleep(Duration::from_millis(100));
-            let t = Instant::now();
-            s.js.publish(joints(now_ns(), &nm, &vec![0.2; cfg_dim]))
-                .unwrap();
-            let end = t + Duration::from_secs(10);
-            while s.chunks.lock().len() == n0 && Instant::now() < end {
-                std::thread::sleep(Duration::from_micros(200));
-            }
-            let got = s.chunks.lock().get(n0).map(|(at, _)| *at);
-            if let Some(at) = got {
-                if rep >= 3 {
-                    lat.push(at.duration_since(t).as_secs_f64() * 1e3);
-                }
-            }
-            std::thread::sleep(Duration::from_millis(50));
-        }
-        lat.sort_by(f64::total_cmp);
-        assert!(lat.len() >= reps / 2, "{model}: only {} chunks", lat.len());
-        let q = |p: f64| lat[((p * lat.len() as f64).ceil() as usize).clamp(1, lat.len()) - 1];
-        println!(
-            "LATENCY {model} preset {preset} DDIM 10: obs in -> chunk out p50 {:.1} ms, p99 {:.1} ms ({} runs)",
-            q(0.5),
-            q(0.99),
-            lat.len()
-        );
-    }
 }

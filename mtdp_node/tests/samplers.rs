@@ -2,6 +2,8 @@
 //! `tests/fixtures/schedulers.safetensors`: betas, cumulative alphas, timestep lists, and full
 //! sampling loops driven by the exact noise predictor of a Gaussian toy distribution.
 
+mod common;
+
 use std::collections::HashMap;
 use std::path::PathBuf;
 
@@ -120,22 +122,6 @@ fn run(
     x
 }
 
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
-    assert_eq!(a.dims(), b.dims());
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_dtype(DType::F64)
-        .unwrap()
-        .to_scalar::<f64>()
-        .unwrap()
-}
-
 fn mean_std(x: &Tensor) -> (f64, f64) {
     let v: Vec<f64> = x
         .flatten_all()
@@ -223,7 +209,7 @@ fn ddpm_loop_reproduces_diffusers() {
     let out = run(ddpm.as_mut(), &model, f.get("init_noise"), |k| {
         Some(noises.get(k).unwrap())
     });
-    let err = max_abs_diff(&out, f.get("ddpm.final"));
+    let err = common::max_abs(&out, f.get("ddpm.final"));
     eprintln!("DDPM 100 steps: max abs error {err:e}");
     assert!(err < 1e-5, "DDPM final: max abs error {err:e}");
 }
@@ -252,7 +238,7 @@ fn ddim_loops_match_diffusers_where_the_steps_agree() {
                 "eta = 0 is deterministic"
             );
             let out = run(ddim.as_mut(), &model, f.get("init_noise"), |_| None);
-            let err = max_abs_diff(&out, f.get(&format!("ddim.{name}.{n}.final")));
+            let err = common::max_abs(&out, f.get(&format!("ddim.{name}.{n}.final")));
             eprintln!("DDIM {name} N={n}: max abs error {err:e}");
             assert!(err < 1e-4, "DDIM {name} N={n}: max abs error {err:e}");
             exact.push(format!("{name}.{n}"));
@@ -344,7 +330,7 @@ fn ddim_converges_to_the_exact_ode_map() {
     let ab = model.ab[T - 1];
     let k = model.s / (ab * model.s * model.s + 1.0 - ab).sqrt();
     let exact = init.affine(k, model.mu - k * ab.sqrt() * model.mu).unwrap();
-    let errs: Vec<f64> = [10, 25, 100]
+    let errs: Vec<f32> = [10, 25, 100]
         .iter()
         .map(|&n| {
             let mut ddim = make_sampler(
@@ -352,7 +338,7 @@ fn ddim_converges_to_the_exact_ode_map() {
                 &spec(SamplerKind::Ddim, n, TimestepSpacing::Trailing, 0.0),
             )
             .unwrap();
-            max_abs_diff(&run(ddim.as_mut(), &model, init, |_| None), &exact)
+            common::max_abs(&run(ddim.as_mut(), &model, init, |_| None), &exact)
         })
         .collect();
     eprintln!("DDIM trailing vs exact ODE map, N = 10, 25, 100: {errs:?}");
@@ -386,7 +372,7 @@ fn ddim_with_eta_one_is_ddpm() {
         let noise = |k: usize| Some(noises.get(k).unwrap());
         let a = run(ddim.as_mut(), &model, f.get("init_noise"), noise);
         let b = run(ddpm.as_mut(), &model, f.get("init_noise"), noise);
-        let err = max_abs_diff(&a, &b);
+        let err = common::max_abs(&a, &b);
         assert!(
             err < 1e-4,
             "N={n}: DDIM(eta=1) vs DDPM max abs diff {err:e}"
@@ -403,7 +389,7 @@ fn ddim_with_eta_one_is_ddpm() {
             f.get("init_noise"),
             |_| None,
         );
-        assert!(max_abs_diff(&a, &c) > 0.05);
+        assert!(common::max_abs(&a, &c) > 0.05);
     }
     // a stochastic step without noise is an error, not a silent deterministic step
     let mut ddim = make_sampler(
@@ -428,13 +414,13 @@ fn dpmpp_matches_diffusers() {
         .unwrap();
         assert!((0..n).all(|i| !dpm.needs_noise(i)));
         let out = run(dpm.as_mut(), &model, f.get("init_noise"), |_| None);
-        let err = max_abs_diff(&out, f.get(&format!("dpmpp2m.{n}.final")));
+        let err = common::max_abs(&out, f.get(&format!("dpmpp2m.{n}.final")));
         eprintln!("DPM-Solver++ 2M N={n}: max abs error {err:e}");
         assert!(err < 1e-4, "DPM-Solver++ N={n}: max abs error {err:e}");
         // reset() starts a fresh trajectory with the same result
         dpm.reset();
         let again = run(dpm.as_mut(), &model, f.get("init_noise"), |_| None);
-        assert_eq!(max_abs_diff(&out, &again), 0.0);
+        assert_eq!(common::max_abs(&out, &again), 0.0);
     }
 }
 
@@ -560,7 +546,7 @@ fn add_noise_follows_the_forward_process() {
     let got = s.add_noise(&x0, &noise, &t).unwrap();
     let t_u32 = Tensor::new(&[0u32, 37, 99], &dev).unwrap();
     assert_eq!(
-        max_abs_diff(&got, &s.add_noise(&x0, &noise, &t_u32).unwrap()),
+        common::max_abs(&got, &s.add_noise(&x0, &noise, &t_u32).unwrap()),
         0.0
     );
     for (b, &ti) in ts.iter().enumerate() {
@@ -572,12 +558,12 @@ fn add_noise_follows_the_forward_process() {
                 .affine((1.0 - ab).sqrt(), 0.0)
                 .unwrap())
         .unwrap();
-        let err = max_abs_diff(&got.get(b).unwrap(), &want);
+        let err = common::max_abs(&got.get(b).unwrap(), &want);
         assert!(err < 1e-6, "t={ti}: {err:e}");
     }
     // t = 0 is almost clean, t = 99 almost pure noise
-    assert!(max_abs_diff(&got.get(0).unwrap(), &x0.get(0).unwrap()) < 0.1);
-    assert!(max_abs_diff(&got.get(2).unwrap(), &noise.get(2).unwrap()) < 0.05);
+    assert!(common::max_abs(&got.get(0).unwrap(), &x0.get(0).unwrap()) < 0.1);
+    assert!(common::max_abs(&got.get(2).unwrap(), &noise.get(2).unwrap()) < 0.05);
     // bad timesteps are errors
     let bad = Tensor::new(&[0i64, 37, 100], &dev).unwrap();
     assert!(s.add_noise(&x0, &noise, &bad).is_err());
@@ -586,13 +572,19 @@ fn add_noise_follows_the_forward_process() {
     let short = Tensor::new(&[0i64, 1], &dev).unwrap();
     assert!(s.add_noise(&x0, &noise, &short).is_err());
     // the training target follows the prediction type
-    assert_eq!(max_abs_diff(&s.training_target(&x0, &noise), &noise), 0.0);
+    assert_eq!(
+        common::max_abs(&s.training_target(&x0, &noise), &noise),
+        0.0
+    );
     let sample = NoiseSchedule::new(&ScheduleConfig {
         prediction_type: mtdp::diffusion::PredictionType::Sample,
         ..Default::default()
     })
     .unwrap();
-    assert_eq!(max_abs_diff(&sample.training_target(&x0, &noise), &x0), 0.0);
+    assert_eq!(
+        common::max_abs(&sample.training_target(&x0, &noise), &x0),
+        0.0
+    );
 }
 
 #[test]

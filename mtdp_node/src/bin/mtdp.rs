@@ -85,6 +85,9 @@ enum Cmd {
     },
     /// Time forward passes and whole chunks at batch 1 (see benches/ for the PyTorch side).
     Bench(BenchArgs),
+    /// Time the batch-1 kernels of this CPU (dense layers at the transformer's and UNet's
+    /// shapes with f32 and f16 weights, GELU, Mish), one thread.
+    BenchKernels,
     /// Train a policy from a YAML config (config/train/*.yaml).
     Train {
         #[arg(long)]
@@ -266,6 +269,12 @@ fn run(cli: Cli) -> Result<()> {
             seed,
         } => predict(&checkpoint, &input, &output, &sampler, seed),
         Cmd::Bench(args) => bench(&args),
+        Cmd::BenchKernels => {
+            for line in mtdp::fast::kernels::speed::report() {
+                println!("{line}");
+            }
+            Ok(())
+        }
         Cmd::PlotLogs { panel, output } => {
             let panels = panel
                 .iter()

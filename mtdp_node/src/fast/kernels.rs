@@ -362,8 +362,9 @@ mod tests {
     }
 }
 
-#[cfg(test)]
-mod speed {
+/// Speed of this CPU's batch-1 kernels (`mtdp bench-kernels`): the dense-layer kernel at the
+/// transformer's and the UNet's shapes, f32 and f16 weights, one thread, and the activations.
+pub mod speed {
     use super::*;
     use crate::fast::packed::{self, Isa, Panels};
 
@@ -408,13 +409,12 @@ mod speed {
         )
     }
 
-    /// `cargo test --release -p mtdp_node --lib fast::kernels::speed -- --ignored --nocapture`
-    /// (this CPU's best kernels; `fast_path` tests compare them with the others).
-    #[test]
-    #[ignore]
-    fn kernel_speed() {
+    /// One line per measurement, for this CPU's best kernel path (the `fast_path` tests check
+    /// every path against the others).
+    pub fn report() -> Vec<String> {
+        let mut out = Vec::new();
         let isa = Isa::detect();
-        println!("dense-layer kernel: {isa:?}");
+        out.push(format!("dense-layer kernel: {isa:?}"));
         // the transformer's shapes (weights in cache / 36 MiB), then the UNet's at batch 1
         // (256 MiB of f32 weights streamed, far past the caches), one thread
         for (m, k, n, reps) in [
@@ -426,10 +426,10 @@ mod speed {
         ] {
             for half in [false, true] {
                 let (g, bw) = time_linear(isa, m, k, n, reps, half);
-                println!(
+                out.push(format!(
                     "linear {m}x{k}x{n} {}: {g:.1} GFLOP/s, {bw:.1} GB/s of weights",
                     if half { "f16" } else { "f32" }
-                );
+                ));
             }
         }
         let src: Vec<f32> = (0..10 * 1024)
@@ -441,18 +441,19 @@ mod speed {
             h.copy_from_slice(&src);
             gelu_erf(&mut h);
         }
-        println!(
+        out.push(format!(
             "gelu 10x1024: {:.1} us",
             t.elapsed().as_secs_f64() / 200.0 * 1e6
-        );
+        ));
         let t = std::time::Instant::now();
         for _ in 0..200 {
             h.copy_from_slice(&src);
             mish(&mut h);
         }
-        println!(
+        out.push(format!(
             "mish 10x1024: {:.1} us",
             t.elapsed().as_secs_f64() / 200.0 * 1e6
-        );
+        ));
+        out
     }
 }

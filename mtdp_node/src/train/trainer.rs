@@ -711,40 +711,8 @@ pub fn planned_workers(cfg: &TrainConfig, opts: &TrainOptions) -> usize {
 
 /// Trains the policy described by `cfg`.
 pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
-    let mut cfg = cfg.clone();
-    if let Some(d) = &opts.dataset {
-        cfg.dataset.path = d.clone();
-    }
-    if let Some(m) = opts.max_steps {
-        cfg.max_steps = Some(m);
-    }
-    if let Some(o) = &opts.out_dir {
-        cfg.out_dir = Some(o.clone());
-    }
-    cfg.validate()?;
-    let out = cfg.out_dir();
-    std::fs::create_dir_all(&out).map_err(|e| Error::Io {
-        path: out.clone(),
-        source: e,
-    })?;
-    let state_path = out.join("latest.state.safetensors");
-    if !opts.resume && state_path.exists() {
-        return Err(Error::config(format!(
-            "{} already holds a run: pass --resume to continue it, or choose another --out",
-            out.display()
-        )));
-    }
-    if opts.resume && !state_path.exists() {
-        return Err(Error::config(format!(
-            "--resume: {} does not exist",
-            state_path.display()
-        )));
-    }
-    let yaml = serde_yaml::to_string(&cfg).map_err(|e| Error::config(e.to_string()))?;
-    std::fs::write(out.join("config.yaml"), yaml).map_err(|e| Error::Io {
-        path: out.join("config.yaml"),
-        source: e,
-    })?;
+    let cfg = with_overrides(cfg, opts)?;
+    let out = prepare_run_folder(&cfg, opts.resume)?;
 
     let dev = Device::Cpu;
     let seq = SequenceConfig::for_policy(&cfg.policy);
@@ -783,18 +751,7 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     let per_epoch = EpochPlan::new(data.train.len(), bs, None, false).n_batches() as u64;
     let total_steps = per_epoch * cfg.num_epochs;
     let max_steps = cfg.max_steps.unwrap_or(u64::MAX).min(total_steps);
-    let bar = if opts.progress {
-        ProgressBar::new(max_steps)
-    } else {
-        ProgressBar::hidden()
-    };
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{spinner} {msg} [{bar:25}] {pos}/{len} steps, {per_sec}, ETA {eta}",
-        )
-        .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    bar.set_position(run.step);
+    let bar = progress_bar(max_steps, opts.progress, run.step);
     let t0 = Instant::now();
     let (mut first_loss, mut last_loss) = (f64::NAN, f64::NAN);
     let mut samples_done = 0usize;
@@ -830,24 +787,7 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
                 t_opt,
             } = run.train_step(&data.train, plan.batch(run.batch_in_epoch), lr)?;
             if opts.profile {
-                let total = t_fwd + t_bwd + t_opt;
-                // the dense layers' rate, on the fast engine (which counts its FLOPs)
-                let rate = match &run.engine {
-                    EngineState::Fast(f) => format!(
-                        ", {:.1} GFLOP/s",
-                        2.0 * f.macs_per_sample() * samples as f64 / total / 1e9
-                    ),
-                    EngineState::Reference { .. } => String::new(),
-                };
-                eprintln!(
-                    "step {}: forward {:.1} ms, backward {:.1} ms, optimizer+ema {:.1} ms, \
-                     total {:.1} ms{rate}",
-                    run.step,
-                    t_fwd * 1e3,
-                    t_bwd * 1e3,
-                    t_opt * 1e3,
-                    total * 1e3
-                );
+                eprintln!("{}", profile_line(&run, samples, (t_fwd, t_bwd, t_opt)));
             }
             run.step += 1;
             run.batch_in_epoch += 1;
@@ -910,6 +850,89 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         samples_per_s: samples_done as f64 / t0.elapsed().as_secs_f64().max(1e-9),
         stopped_early: stopped,
     })
+}
+
+/// `cfg` with the command line's dataset, step budget and run folder applied, validated.
+fn with_overrides(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainConfig> {
+    let mut cfg = cfg.clone();
+    if let Some(d) = &opts.dataset {
+        cfg.dataset.path = d.clone();
+    }
+    if let Some(m) = opts.max_steps {
+        cfg.max_steps = Some(m);
+    }
+    if let Some(o) = &opts.out_dir {
+        cfg.out_dir = Some(o.clone());
+    }
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+/// Creates the run folder (refusing to overwrite a run unless resuming, and to resume
+/// nothing) and writes the resolved `config.yaml` into it.
+fn prepare_run_folder(cfg: &TrainConfig, resume: bool) -> Result<PathBuf> {
+    let out = cfg.out_dir();
+    std::fs::create_dir_all(&out).map_err(|e| Error::Io {
+        path: out.clone(),
+        source: e,
+    })?;
+    let state_path = out.join("latest.state.safetensors");
+    if !resume && state_path.exists() {
+        return Err(Error::config(format!(
+            "{} already holds a run: pass --resume to continue it, or choose another --out",
+            out.display()
+        )));
+    }
+    if resume && !state_path.exists() {
+        return Err(Error::config(format!(
+            "--resume: {} does not exist",
+            state_path.display()
+        )));
+    }
+    let yaml = serde_yaml::to_string(cfg).map_err(|e| Error::config(e.to_string()))?;
+    std::fs::write(out.join("config.yaml"), yaml).map_err(|e| Error::Io {
+        path: out.join("config.yaml"),
+        source: e,
+    })?;
+    Ok(out)
+}
+
+/// The progress bar over `max_steps` (hidden unless `show`), at `start`.
+fn progress_bar(max_steps: u64, show: bool, start: u64) -> ProgressBar {
+    let bar = if show {
+        ProgressBar::new(max_steps)
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} {msg} [{bar:25}] {pos}/{len} steps, {per_sec}, ETA {eta}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_position(start);
+    bar
+}
+
+/// `--profile`'s line for one step: the phases' times (s) and, on the fast engine (which
+/// counts its FLOPs), the dense layers' rate.
+fn profile_line(run: &Run, samples: usize, (fwd, bwd, opt): (f64, f64, f64)) -> String {
+    let total = fwd + bwd + opt;
+    let rate = match &run.engine {
+        EngineState::Fast(f) => format!(
+            ", {:.1} GFLOP/s",
+            2.0 * f.macs_per_sample() * samples as f64 / total / 1e9
+        ),
+        EngineState::Reference { .. } => String::new(),
+    };
+    format!(
+        "step {}: forward {:.1} ms, backward {:.1} ms, optimizer+ema {:.1} ms, total {:.1} ms{rate}",
+        run.step,
+        fwd * 1e3,
+        bwd * 1e3,
+        opt * 1e3,
+        total * 1e3
+    )
 }
 
 #[cfg(test)]

@@ -36,6 +36,19 @@ pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> (f32, f32) {
     (d, m)
 }
 
+/// Max |a - b| of two tensors of one shape.
+pub fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
+    max_abs_diff(a, b).0
+}
+
+/// Max |a - b| of two slices (compared up to the shorter one's length).
+pub fn max_abs_slice(a: &[f32], b: &[f32]) -> f32 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max)
+}
+
 /// Asserts `got` matches `want` within `rel * max(1, max|want|)`.
 pub fn assert_close(got: &Tensor, want: &Tensor, rel: f32, what: &str) {
     let (d, m) = max_abs_diff(got, want);

@@ -355,3 +355,51 @@ pub fn spawn_node_binary(domain: u16, params: &std::path::Path) -> NodeProc {
         .expect("spawn mtdp_node");
     NodeProc(child)
 }
+
+/// A fresh scratch folder for this process (`tag` tells tests apart).
+pub fn tmpdir(tag: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("mtdp_ros_{}_{tag}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// `mtdp init --model <model> --preset <preset>` into `dir`.
+pub fn make_checkpoint(dir: &std::path::Path, model: &str, preset: &str) -> std::path::PathBuf {
+    let p = dir.join(format!("{}_{preset}.safetensors", model.replace(':', "_")));
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_mtdp"))
+        .args([
+            "init", "--model", model, "--preset", preset, "--seed", "0", "--output",
+        ])
+        .arg(&p)
+        .output()
+        .expect("run mtdp init");
+    assert!(
+        out.status.success(),
+        "mtdp init failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    p
+}
+
+/// A node binary serving `params` on `domain`, and a peer there with the action chunks it
+/// receives and a `/joint_states` publisher.
+pub struct Served {
+    pub peer: Peer,
+    pub chunks: Log<JointTrajectory>,
+    pub js: ros2_client::Publisher<JointState>,
+    /// Last: fields drop in order, so the node is stopped after the peer is gone.
+    pub _node: NodeProc,
+}
+
+pub fn serve(domain: u16, params: &std::path::Path) -> Served {
+    let node = spawn_node_binary(domain, params);
+    let mut peer = Peer::new(domain);
+    let chunks = peer.collect::<JointTrajectory>("/mtdp_node/action_chunk", reliable(10));
+    let js = peer.publisher::<JointState>("/joint_states", best_effort(10));
+    Served {
+        peer,
+        chunks,
+        js,
+        _node: node,
+    }
+}

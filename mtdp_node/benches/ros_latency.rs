@@ -1,11 +1,15 @@
-//! Latency benchmark on the image config: the real `mtdp_node` binary, PushT image checkpoint
-//! (camera `image` 96x96 center-cropped to 84, ResNet-18 GroupNorm + SpatialSoftmax(32) -> 64,
-//! agent_pos 2; network at the paper-image size, randomly initialised), DDIM 10 steps. A
-//! ros2-client peer resets the node, publishes To = 2 steps (rgb8 96x96 image + joint state) and
-//! times publishing the second step -> receiving the chunk.
-//! `MTDP_BENCH_MODELS="dp_transformer mtdp" cargo test [--release] -p mtdp_node --test
-//! ros_bench_image -- --ignored --nocapture`
+//! Observation in -> chunk out latency of the real `mtdp_node` binary over loopback DDS: a
+//! ros2-client peer resets the node, publishes To = 2 observation steps and times publishing
+//! the second one -> receiving the chunk (DDIM 10, randomly initialised networks; p50 / p99).
+//!
+//! `cargo bench -p mtdp_node --bench ros_latency -- [--models "dp_transformer mtdp"]
+//! [--preset paper-image] [--reps 30] [--image]`
+//!
+//! Low-dim: checkpoints from `mtdp init --model <family> --preset <preset>`. `--image`: the
+//! PushT image config instead (camera `image` 96x96 center-cropped to 84, ResNet-18 GroupNorm +
+//! SpatialSoftmax(32) -> 64, agent_pos 2; network at the paper-image size).
 
+#[path = "../tests/ros_common/mod.rs"]
 mod ros_common;
 
 use std::collections::BTreeMap;
@@ -13,6 +17,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+use anyhow::{bail, Result};
 use candle_core::Device;
 use msg_bridge::msg::sensor_msgs::{Image, JointState};
 use msg_bridge::msg::std_srvs::{TriggerRequest, TriggerResponse};
@@ -23,6 +28,102 @@ use mtdp::normalizer::{Affine, LinearNormalizer};
 use mtdp::policy::Policy;
 use mtdp::vision::{PoolHead, VisionConfig, VisionNorm};
 use ros_common::*;
+
+fn main() -> Result<()> {
+    let (mut models, mut preset, mut reps, mut image) = (
+        "dp_transformer mtdp".to_string(),
+        "paper-image".to_string(),
+        30usize,
+        false,
+    );
+    let mut args = std::env::args().skip(1);
+    while let Some(a) = args.next() {
+        let mut value = |name: &str| match args.next() {
+            Some(v) => Ok(v),
+            None => bail!("{name} needs a value"),
+        };
+        match a.as_str() {
+            "--models" => models = value("--models")?,
+            "--preset" => preset = value("--preset")?,
+            "--reps" => match value("--reps")?.parse() {
+                Ok(n) if n > 0 => reps = n,
+                _ => bail!("--reps takes a positive number"),
+            },
+            "--image" => image = true,
+            // `cargo bench` passes --bench to every bench binary
+            "--bench" => {}
+            other => {
+                bail!("unknown argument {other} (expected --models, --preset, --reps N, --image)")
+            }
+        }
+    }
+    if image {
+        image_config(&models, reps);
+    } else {
+        lowdim(&models, &preset, reps);
+    }
+    Ok(())
+}
+
+/// Low-dim observations at `preset`'s size: publish To = 2 joint states, time the second ->
+/// the chunk.
+fn lowdim(models: &str, preset: &str, reps: usize) {
+    for (k, model) in models.split_whitespace().enumerate() {
+        let dir = tmpdir(&format!("bench{k}"));
+        let ckpt = make_checkpoint(&dir, model, preset);
+        let cfg_dim = if preset == "paper-image" { 66 } else { 20 };
+        let names: Vec<String> = (0..cfg_dim).map(|i| format!("q{i}")).collect();
+        let p = dir.join("node.yaml");
+        std::fs::write(
+            &p,
+            format!(
+                "/**:\n  ros__parameters:\n    checkpoint: {}\n    sampler: ddim\n    num_inference_steps: 10\n    proprio_joint_names: [{}]\n    action_joint_names: [action_x, action_y]\n",
+                ckpt.display(),
+                names.join(", ")
+            ),
+        )
+        .unwrap();
+        let mut s = serve(domain_for(40 + k as u32), &p);
+        let nm: Vec<&str> = names.iter().map(String::as_str).collect();
+        let mut lat = Vec::new();
+        for rep in 0..reps + 3 {
+            let _: Option<TriggerResponse> = s.peer.call(
+                "/mtdp_node/reset",
+                "std_srvs",
+                "Trigger",
+                TriggerRequest::default(),
+                Duration::from_secs(5),
+            );
+            let n0 = s.chunks.lock().len();
+            s.js.publish(joints(now_ns(), &nm, &vec![0.1; cfg_dim]))
+                .unwrap();
+            std::thread::sleep(Duration::from_millis(100));
+            let t = Instant::now();
+            s.js.publish(joints(now_ns(), &nm, &vec![0.2; cfg_dim]))
+                .unwrap();
+            let end = t + Duration::from_secs(10);
+            while s.chunks.lock().len() == n0 && Instant::now() < end {
+                std::thread::sleep(Duration::from_micros(200));
+            }
+            let got = s.chunks.lock().get(n0).map(|(at, _)| *at);
+            if let Some(at) = got {
+                if rep >= 3 {
+                    lat.push(at.duration_since(t).as_secs_f64() * 1e3);
+                }
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        lat.sort_by(f64::total_cmp);
+        assert!(lat.len() >= reps / 2, "{model}: only {} chunks", lat.len());
+        let q = |p: f64| lat[((p * lat.len() as f64).ceil() as usize).clamp(1, lat.len()) - 1];
+        println!(
+            "LATENCY {model} preset {preset} DDIM 10: obs in -> chunk out p50 {:.1} ms, p99 {:.1} ms ({} runs)",
+            q(0.5),
+            q(0.99),
+            lat.len()
+        );
+    }
+}
 
 fn make_image_checkpoint(dir: &Path, model: &str) -> PathBuf {
     let mut cfg = mtdp::presets::policy_config("paper-image", model).unwrap();
@@ -65,15 +166,9 @@ fn make_image_checkpoint(dir: &Path, model: &str) -> PathBuf {
     p
 }
 
-#[test]
-#[ignore = "benchmark"]
-fn ros_bench_image_latency() {
-    let models =
-        std::env::var("MTDP_BENCH_MODELS").unwrap_or_else(|_| "dp_transformer mtdp".into());
-    let reps: usize = std::env::var("MTDP_BENCH_REPS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(30);
+/// The PushT image config: publish To = 2 steps (rgb8 96x96 image + joint state), time the
+/// second -> the chunk.
+fn image_config(models: &str, reps: usize) {
     for (k, model) in models.split_whitespace().enumerate() {
         let dir = std::env::temp_dir().join(format!("mtdp_bench_img_{}_{k}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
