@@ -279,31 +279,7 @@ pub fn policy_config(cfg: &Json, tensors: &BTreeMap<String, Tensor>) -> Result<M
     let policy = &header.policy;
     let policy_target = header.policy_target.clone();
     let pclass = header.class();
-    match pclass {
-        "DiffusionTransformerLowdimPolicy" | "DiffusionUnetLowdimPolicy" => {}
-        c if super::image::is_image_policy(c) => {
-            return Err(Error::config(format!(
-                "`{policy_target}` is an image policy: this mapping takes the lowdim \
-                 DiffusionTransformerLowdimPolicy and DiffusionUnetLowdimPolicy; \
-                 import_dp_checkpoint (`mtdp import-dp`) maps it through import_dp::image"
-            )))
-        }
-        c if c.contains("Image") || c.contains("Hybrid") || c.contains("Video") => {
-            return Err(Error::config(format!(
-                "`{policy_target}` is an image policy that is not supported (supported image \
-                 policies: {}; lowdim: DiffusionTransformerLowdimPolicy, \
-                 DiffusionUnetLowdimPolicy)",
-                super::image::SUPPORTED.join(", ")
-            )))
-        }
-        _ => {
-            return Err(Error::config(format!(
-                "policy `{policy_target}` is not supported (supported: \
-                 DiffusionTransformerLowdimPolicy, DiffusionUnetLowdimPolicy, {})",
-                super::image::SUPPORTED.join(", ")
-            )))
-        }
-    }
+    check_lowdim_class(pclass, &policy_target)?;
     let model = policy.sub("model")?;
     let model_target = model
         .str_opt("_target_")?
@@ -366,52 +342,8 @@ pub fn policy_config(cfg: &Json, tensors: &BTreeMap<String, Tensor>) -> Result<M
         unet(&model, n_obs_steps, obs_dim, tensors, &mut checks)?
     };
 
-    // the network's ends must match the policy's dims
-    match &model_cfg {
-        ModelConfig::DpTransformer(c) => {
-            checks.eq(
-                "policy.model.input_dim vs policy.action_dim",
-                action_dim,
-                c.dims.input_dim,
-            );
-            checks.eq(
-                "policy.model.output_dim vs policy.action_dim",
-                action_dim,
-                c.dims.output_dim,
-            );
-            checks.eq(
-                "policy.model.cond_dim vs policy.obs_dim",
-                obs_dim,
-                c.dims.cond_dim,
-            );
-            checks.eq(
-                "policy.model.horizon vs policy.horizon",
-                horizon,
-                c.dims.horizon,
-            );
-        }
-        ModelConfig::DpUnet(c) => {
-            checks.eq(
-                "policy.model.input_dim vs policy.action_dim",
-                action_dim,
-                c.input_dim,
-            );
-        }
-        _ => {}
-    }
-    for (key, dim) in [("obs", obs_dim), ("action", action_dim)] {
-        for part in ["scale", "offset"] {
-            let name = format!("normalizer.params_dict.{key}.{part}");
-            match tensors.get(&name) {
-                Some(t) => checks.eq(&format!("size of `{name}`"), dim, t.elem_count()),
-                None => {
-                    return Err(Error::config(format!(
-                        "the state_dict has no `{name}` (was the normalizer never fitted?)"
-                    )))
-                }
-            }
-        }
-    }
+    check_ends(&model_cfg, action_dim, obs_dim, horizon, &mut checks);
+    check_normalizer(tensors, obs_dim, action_dim, &mut checks)?;
     checks.finish()?;
 
     let (schedule, sampler, scheduler_target) = header.scheduler()?;
@@ -446,6 +378,97 @@ pub fn policy_config(cfg: &Json, tensors: &BTreeMap<String, Tensor>) -> Result<M
         scheduler_target,
         notes,
     })
+}
+
+/// Refuses every policy class but the two lowdim ones this mapping takes, saying where the
+/// others go (the image importer) or that they are not supported.
+fn check_lowdim_class(pclass: &str, policy_target: &str) -> Result<()> {
+    match pclass {
+        "DiffusionTransformerLowdimPolicy" | "DiffusionUnetLowdimPolicy" => Ok(()),
+        c if super::image::is_image_policy(c) => Err(Error::config(format!(
+            "`{policy_target}` is an image policy: this mapping takes the lowdim \
+                 DiffusionTransformerLowdimPolicy and DiffusionUnetLowdimPolicy; \
+                 import_dp_checkpoint (`mtdp import-dp`) maps it through import_dp::image"
+        ))),
+        c if c.contains("Image") || c.contains("Hybrid") || c.contains("Video") => {
+            Err(Error::config(format!(
+                "`{policy_target}` is an image policy that is not supported (supported image \
+                 policies: {}; lowdim: DiffusionTransformerLowdimPolicy, \
+                 DiffusionUnetLowdimPolicy)",
+                super::image::SUPPORTED.join(", ")
+            )))
+        }
+        _ => Err(Error::config(format!(
+            "policy `{policy_target}` is not supported (supported: \
+                 DiffusionTransformerLowdimPolicy, DiffusionUnetLowdimPolicy, {})",
+            super::image::SUPPORTED.join(", ")
+        ))),
+    }
+}
+
+/// The network's ends must match the policy's dims.
+fn check_ends(
+    model_cfg: &ModelConfig,
+    action_dim: usize,
+    obs_dim: usize,
+    horizon: usize,
+    checks: &mut Checks,
+) {
+    match model_cfg {
+        ModelConfig::DpTransformer(c) => {
+            checks.eq(
+                "policy.model.input_dim vs policy.action_dim",
+                action_dim,
+                c.dims.input_dim,
+            );
+            checks.eq(
+                "policy.model.output_dim vs policy.action_dim",
+                action_dim,
+                c.dims.output_dim,
+            );
+            checks.eq(
+                "policy.model.cond_dim vs policy.obs_dim",
+                obs_dim,
+                c.dims.cond_dim,
+            );
+            checks.eq(
+                "policy.model.horizon vs policy.horizon",
+                horizon,
+                c.dims.horizon,
+            );
+        }
+        ModelConfig::DpUnet(c) => {
+            checks.eq(
+                "policy.model.input_dim vs policy.action_dim",
+                action_dim,
+                c.input_dim,
+            );
+        }
+        _ => {}
+    }
+}
+
+/// The fitted normalizer's obs and action scale / offset must exist, of the policy's sizes.
+fn check_normalizer(
+    tensors: &BTreeMap<String, Tensor>,
+    obs_dim: usize,
+    action_dim: usize,
+    checks: &mut Checks,
+) -> Result<()> {
+    for (key, dim) in [("obs", obs_dim), ("action", action_dim)] {
+        for part in ["scale", "offset"] {
+            let name = format!("normalizer.params_dict.{key}.{part}");
+            match tensors.get(&name) {
+                Some(t) => checks.eq(&format!("size of `{name}`"), dim, t.elem_count()),
+                None => {
+                    return Err(Error::config(format!(
+                        "the state_dict has no `{name}` (was the normalizer never fitted?)"
+                    )))
+                }
+            }
+        }
+    }
+    Ok(())
 }
 
 fn transformer(

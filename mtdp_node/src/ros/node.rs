@@ -383,6 +383,7 @@ where
 
 /// Takes converted samples of the observation sources into the history, or counts and logs
 /// why not; both the cameras and the proprio source go through it.
+#[derive(Clone)]
 struct Intake {
     shared: Arc<Shared>,
     clock: Arc<NodeClock>,
@@ -529,86 +530,17 @@ pub fn start(
             |why| tracing::warn!("/clock: {why}"),
         )?;
     }
-    let mut source_names: Vec<String> = Vec::new();
-
-    // cameras
-    for (i, ((cam, h, w), t)) in layout.cameras.iter().zip(&params.image_topics).enumerate() {
-        let t = topic(t);
-        source_names.push(t.clone());
-        let intake = Intake {
-            shared: shared.clone(),
-            clock: clock.clone(),
-            rejects: rejects.clone(),
-            log: log.clone(),
-        };
-        let ((h, w), label) = ((*h, *w), format!("image on {t} (camera `{cam}`)"));
-        let tname = t.clone();
-        let bad = count_bad(&rejects, &log, i, &t);
-        spawn_subscription::<Image, _>(
-            &mut node,
-            &t,
-            params.image_qos,
-            move |m| {
-                intake.take(i, &tname, &label, || {
-                    let img = image_to_chw(&m, h, w).map_err(|e| e.to_string())?;
-                    Ok((stamp_ns(&m.header), img.data))
-                })
-            },
-            bad,
-        )?;
-    }
-    // proprio
+    let intake = Intake {
+        shared: shared.clone(),
+        clock: clock.clone(),
+        rejects: rejects.clone(),
+        log: log.clone(),
+    };
+    let mut source_names = subscribe_cameras(&mut node, &topic, params, layout, &intake)?;
     if has_low {
-        let t = topic(&params.proprio_topic);
-        source_names.push(t.clone());
-        let (dim, names) = (layout.low_dim, params.proprio_joint_names.clone());
-        let intake = Intake {
-            shared: shared.clone(),
-            clock: clock.clone(),
-            rejects: rejects.clone(),
-            log: log.clone(),
-        };
-        let ck2 = clock.clone();
-        let label = format!("proprio on {t}");
-        let tname = t.clone();
-        let push =
-            move |res: Result<(i64, Vec<f32>), String>| intake.take(anchor, &tname, &label, || res);
-        match params.proprio_type {
-            ProprioType::JointState => spawn_subscription::<JointState, _>(
-                &mut node,
-                &t,
-                params.proprio_qos,
-                move |m| {
-                    push(
-                        lowdim_from_joint_state(&m, &names, dim)
-                            .map(|v| (stamp_ns(&m.header), v))
-                            .map_err(|e| e.to_string()),
-                    )
-                },
-                count_bad(&rejects, &log, anchor, &t),
-            )?,
-            ProprioType::Float32MultiArray => {
-                // no header: the receive time is the stamp
-                spawn_subscription::<Float32MultiArray, _>(
-                    &mut node,
-                    &t,
-                    params.proprio_qos,
-                    move |m| {
-                        push(
-                            lowdim_from_multiarray(&m, dim)
-                                .map_err(|e| e.to_string())
-                                .and_then(|v| match ck2.now_ns() {
-                                    Some(t) => Ok((t, v)),
-                                    None => Err("no /clock message yet (use_sim_time is true; \
-                                                 a Float32MultiArray has no stamp of its own)"
-                                        .to_string()),
-                                }),
-                        )
-                    },
-                    count_bad(&rejects, &log, anchor, &t),
-                )?
-            }
-        }
+        source_names.push(subscribe_proprio(
+            &mut node, &topic, params, layout, anchor, &intake,
+        )?);
     }
 
     // chunk publisher
@@ -652,39 +584,20 @@ pub fn start(
         )?;
     }
 
-    // worker
-    {
-        let wl = WindowLayout {
+    spawn_worker(
+        &shared,
+        &clock,
+        params,
+        WindowLayout {
             n_cameras: n_cams,
             has_low_dim: has_low,
-        };
-        let names = params.action_joint_names.clone();
-        let frame = params.action_frame_id.clone();
-        let lg = log.clone();
-        let (sh, ck, seed) = (shared.clone(), clock.clone(), params.seed);
-        let schedule = worker::Schedule {
-            sim_inference_s: params.sim_inference_time_s,
-        };
-        let publish = Box::new(move |c: &worker::Chunk| -> anyhow::Result<()> {
-            let traj = chunk_to_trajectory(
-                &c.actions,
-                c.ta,
-                &names,
-                1e9 / c.period_ns as f64,
-                Time::from_nanos(c.stamp_ns),
-                &frame,
-            )?;
-            action_pub.publish(traj).map_err(|e| anyhow!("{e:?}"))
-        });
-        let on_error = Box::new(move |m: &str| lg.log(LogLevel::Error, "worker", m));
-        std::thread::Builder::new()
-            .name("inference".into())
-            .spawn(move || worker::run(sh, ck, wl, schedule, seed, publish, on_error))?;
-    }
+        },
+        action_pub,
+        log.clone(),
+    )?;
 
-    // diagnostics
-    {
-        let mut d = Diagnostics {
+    spawn_diagnostics(
+        Diagnostics {
             shared: shared.clone(),
             clock: clock.clone(),
             rejects: rejects.clone(),
@@ -693,18 +606,9 @@ pub fn start(
             max_age: params.obs_max_age_s,
             period: Duration::from_secs_f64(params.diagnostics_period_s),
             prev_overruns: 0,
-        };
-        std::thread::Builder::new()
-            .name("diagnostics".into())
-            .spawn(move || {
-                while !d.shared.shutdown.load(Ordering::Relaxed) {
-                    std::thread::sleep(d.period);
-                    if let Err(e) = diag_pub.publish(d.report()) {
-                        tracing::warn!("diagnostics: {e:?}");
-                    }
-                }
-            })?;
-    }
+        },
+        diag_pub,
+    )?;
 
     // lifecycle: ~/change_state, ~/get_state, ~/get_available_states,
     // ~/get_available_transitions, ~/get_transition_graph, ~/transition_event
@@ -818,6 +722,144 @@ pub fn start(
         managed,
         node,
     })
+}
+
+/// One subscription per camera (in the checkpoint's camera order); returns their topics.
+fn subscribe_cameras(
+    node: &mut Node,
+    topic: &dyn Fn(&str) -> String,
+    params: &NodeParams,
+    layout: &ObsLayout,
+    intake: &Intake,
+) -> anyhow::Result<Vec<String>> {
+    let mut names = Vec::new();
+    for (i, ((cam, h, w), t)) in layout.cameras.iter().zip(&params.image_topics).enumerate() {
+        let t = topic(t);
+        names.push(t.clone());
+        let intake = intake.clone();
+        let ((h, w), label) = ((*h, *w), format!("image on {t} (camera `{cam}`)"));
+        let tname = t.clone();
+        let bad = count_bad(&intake.rejects, &intake.log, i, &t);
+        spawn_subscription::<Image, _>(
+            node,
+            &t,
+            params.image_qos,
+            move |m| {
+                intake.take(i, &tname, &label, || {
+                    let img = image_to_chw(&m, h, w).map_err(|e| e.to_string())?;
+                    Ok((stamp_ns(&m.header), img.data))
+                })
+            },
+            bad,
+        )?;
+    }
+    Ok(names)
+}
+
+/// The proprio subscription (source `anchor`), of `params.proprio_type`; returns its topic.
+fn subscribe_proprio(
+    node: &mut Node,
+    topic: &dyn Fn(&str) -> String,
+    params: &NodeParams,
+    layout: &ObsLayout,
+    anchor: usize,
+    intake: &Intake,
+) -> anyhow::Result<String> {
+    let t = topic(&params.proprio_topic);
+    let (dim, names) = (layout.low_dim, params.proprio_joint_names.clone());
+    let bad = count_bad(&intake.rejects, &intake.log, anchor, &t);
+    let clock = intake.clock.clone();
+    let (intake, label, tname) = (intake.clone(), format!("proprio on {t}"), t.clone());
+    let push =
+        move |res: Result<(i64, Vec<f32>), String>| intake.take(anchor, &tname, &label, || res);
+    match params.proprio_type {
+        ProprioType::JointState => spawn_subscription::<JointState, _>(
+            node,
+            &t,
+            params.proprio_qos,
+            move |m| {
+                push(
+                    lowdim_from_joint_state(&m, &names, dim)
+                        .map(|v| (stamp_ns(&m.header), v))
+                        .map_err(|e| e.to_string()),
+                )
+            },
+            bad,
+        )?,
+        ProprioType::Float32MultiArray => {
+            // no header: the receive time is the stamp
+            spawn_subscription::<Float32MultiArray, _>(
+                node,
+                &t,
+                params.proprio_qos,
+                move |m| {
+                    push(
+                        lowdim_from_multiarray(&m, dim)
+                            .map_err(|e| e.to_string())
+                            .and_then(|v| match clock.now_ns() {
+                                Some(t) => Ok((t, v)),
+                                None => Err("no /clock message yet (use_sim_time is true; \
+                                             a Float32MultiArray has no stamp of its own)"
+                                    .to_string()),
+                            }),
+                    )
+                },
+                bad,
+            )?
+        }
+    }
+    Ok(t)
+}
+
+/// The inference thread ([`worker::run`]), publishing its chunks on `action_pub`.
+fn spawn_worker(
+    shared: &Arc<Shared>,
+    clock: &Arc<NodeClock>,
+    params: &NodeParams,
+    layout: WindowLayout,
+    action_pub: ros2_client::Publisher<JointTrajectory>,
+    log: RateLimitedLog,
+) -> anyhow::Result<()> {
+    let names = params.action_joint_names.clone();
+    let frame = params.action_frame_id.clone();
+    let (sh, ck, seed) = (shared.clone(), clock.clone(), params.seed);
+    let schedule = worker::Schedule {
+        sim_inference_s: params.sim_inference_time_s,
+    };
+    let publish = Box::new(move |c: &worker::Chunk| -> anyhow::Result<()> {
+        let traj = chunk_to_trajectory(
+            &c.actions,
+            c.ta,
+            &names,
+            1e9 / c.period_ns as f64,
+            Time::from_nanos(c.stamp_ns),
+            &frame,
+        )?;
+        action_pub.publish(traj).map_err(|e| anyhow!("{e:?}"))
+    });
+    let on_error = Box::new(move |m: &str| log.log(LogLevel::Error, "worker", m));
+    std::thread::Builder::new()
+        .name("inference".into())
+        .spawn(move || worker::run(sh, ck, layout, schedule, seed, publish, on_error))?;
+    Ok(())
+}
+
+/// The thread that publishes `d`'s report every `d.period` until shutdown.
+fn spawn_diagnostics(
+    mut d: Diagnostics,
+    diag_pub: ros2_client::Publisher<DiagnosticArray>,
+) -> anyhow::Result<()> {
+    std::thread::Builder::new()
+        .name("diagnostics".into())
+        .spawn(move || {
+            while !d.shared.shutdown.load(Ordering::Relaxed) {
+                std::thread::sleep(d.period);
+                if let Err(e) = diag_pub.publish(d.report()) {
+                    tracing::warn!("diagnostics: {e:?}");
+                }
+            }
+        })?;
+    Ok(())
 }
 
 /// What `/diagnostics` reports on, and the overrun count of the last report.
