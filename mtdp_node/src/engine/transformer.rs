@@ -15,7 +15,7 @@ use super::block::{
 use super::gemm::Isa;
 use super::ops::{self, Dense, MaskRng, Norm, NormTape};
 use super::params::Layout;
-use crate::model::ModelConfig;
+use crate::model::{ModelConfig, TransformerDims};
 use crate::nn::modulation::Variant;
 use crate::{Error, Result};
 
@@ -76,6 +76,22 @@ pub struct Dims {
     pub output_dim: usize,
     pub cond_dim: usize,
     pub n_obs_steps: usize,
+}
+
+impl Dims {
+    /// The sizes of a network of `d` with `s` condition tokens.
+    fn of(d: &TransformerDims, s: usize) -> Self {
+        Self {
+            n: d.n_emb,
+            heads: d.n_head,
+            l: d.horizon,
+            s,
+            input_dim: d.input_dim,
+            output_dim: d.output_dim,
+            cond_dim: d.cond_dim,
+            n_obs_steps: d.n_obs_steps,
+        }
+    }
 }
 
 /// A transformer-family network over a flat parameter buffer.
@@ -201,16 +217,7 @@ impl TransformerNet {
                 let masked = c.causal_attn && c.dims.cond_dim > 0;
                 Self {
                     kind: Kind::DpTransformer,
-                    dims: Dims {
-                        n,
-                        heads: c.dims.n_head,
-                        l: c.dims.horizon,
-                        s,
-                        input_dim: c.dims.input_dim,
-                        output_dim: c.dims.output_dim,
-                        cond_dim: c.dims.cond_dim,
-                        n_obs_steps: c.dims.n_obs_steps,
-                    },
+                    dims: Dims::of(&c.dims, s),
                     input_emb: Dense::new(l, "model.input_emb", c.dims.input_dim, n)?,
                     pos_emb: l.range("model.pos_emb", &[1, c.dims.horizon, n])?,
                     cond: Condition::Memory(cond_path(l, n, c.dims.cond_dim, s, c.n_cond_layers)?),
@@ -241,16 +248,7 @@ impl TransformerNet {
                 let masked = c.causal_attn && c.dims.cond_dim > 0;
                 Self {
                     kind: Kind::Mtdp,
-                    dims: Dims {
-                        n,
-                        heads: c.dims.n_head,
-                        l: c.dims.horizon,
-                        s,
-                        input_dim: c.dims.input_dim,
-                        output_dim: c.dims.output_dim,
-                        cond_dim: c.dims.cond_dim,
-                        n_obs_steps: c.dims.n_obs_steps,
-                    },
+                    dims: Dims::of(&c.dims, s),
                     input_emb: Dense::new(l, "model.input_emb", c.dims.input_dim, n)?,
                     pos_emb: l.range("model.pos_emb", &[1, c.dims.horizon, n])?,
                     cond: Condition::MemoryAndProj(
@@ -287,16 +285,7 @@ impl TransformerNet {
                 let n = c.dims.n_emb;
                 Self {
                     kind: Kind::DpDit,
-                    dims: Dims {
-                        n,
-                        heads: c.dims.n_head,
-                        l: c.dims.horizon,
-                        s: 0,
-                        input_dim: c.dims.input_dim,
-                        output_dim: c.dims.output_dim,
-                        cond_dim: c.dims.cond_dim,
-                        n_obs_steps: c.dims.n_obs_steps,
-                    },
+                    dims: Dims::of(&c.dims, 0),
                     input_emb: Dense::new(l, "model.input_emb", c.dims.input_dim, n)?,
                     pos_emb: l.range("model.pos_emb", &[1, c.dims.horizon, n])?,
                     cond: Condition::Dit {
