@@ -14,12 +14,11 @@ mod ros_common;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Result};
 use candle_core::Device;
-use msg_bridge::msg::sensor_msgs::{Image, JointState};
+use msg_bridge::msg::sensor_msgs::Image;
 use msg_bridge::msg::std_srvs::{TriggerRequest, TriggerResponse};
 use msg_bridge::msg::trajectory_msgs::JointTrajectory;
 use mtdp::checkpoint::varmap_tensors;
@@ -85,44 +84,67 @@ fn lowdim(models: &str, preset: &str, reps: usize) {
         .unwrap();
         let mut s = serve(domain_for(40 + k as u32), &p);
         let nm: Vec<&str> = names.iter().map(String::as_str).collect();
-        let mut lat = Vec::new();
-        for rep in 0..reps + 3 {
-            let _: Option<TriggerResponse> = s.peer.call(
-                "/mtdp_node/reset",
-                "std_srvs",
-                "Trigger",
-                TriggerRequest::default(),
-                Duration::from_secs(5),
-            );
-            let n0 = s.chunks.lock().len();
-            s.js.publish(joints(now_ns(), &nm, &vec![0.1; cfg_dim]))
-                .unwrap();
-            std::thread::sleep(Duration::from_millis(100));
-            let t = Instant::now();
-            s.js.publish(joints(now_ns(), &nm, &vec![0.2; cfg_dim]))
-                .unwrap();
-            let end = t + Duration::from_secs(10);
-            while s.chunks.lock().len() == n0 && Instant::now() < end {
-                std::thread::sleep(Duration::from_micros(200));
-            }
-            let got = s.chunks.lock().get(n0).map(|(at, _)| *at);
-            if let Some(at) = got {
-                if rep >= 3 {
-                    lat.push(at.duration_since(t).as_secs_f64() * 1e3);
-                }
-            }
-            std::thread::sleep(Duration::from_millis(50));
-        }
-        lat.sort_by(f64::total_cmp);
-        assert!(lat.len() >= reps / 2, "{model}: only {} chunks", lat.len());
-        let q = |p: f64| lat[((p * lat.len() as f64).ceil() as usize).clamp(1, lat.len()) - 1];
+        let step = |v: u8| {
+            s.js.publish(joints(now_ns(), &nm, &vec![f64::from(v) / 100.0; cfg_dim]))
+                .unwrap()
+        };
+        let lat = measure(&mut s.peer, &s.chunks, reps, Duration::from_secs(10), step);
+        let (p50, p99) = quantiles(&lat, reps, model);
         println!(
-            "LATENCY {model} preset {preset} DDIM 10: obs in -> chunk out p50 {:.1} ms, p99 {:.1} ms ({} runs)",
-            q(0.5),
-            q(0.99),
+            "LATENCY {model} preset {preset} DDIM 10: obs in -> chunk out p50 {p50:.1} ms, p99 {p99:.1} ms ({} runs)",
             lat.len()
         );
     }
+}
+
+/// `reps` (+ 3 warm-up) rounds of: reset the node, `step(10)`, 100 ms, `step(20)`, wait up to
+/// `timeout` for the chunk. Returns the milliseconds from the second step to the chunk, and each
+/// chunk's point count, of the rounds after the warm-up.
+fn measure(
+    peer: &mut Peer,
+    chunks: &Log<JointTrajectory>,
+    reps: usize,
+    timeout: Duration,
+    step: impl Fn(u8),
+) -> Vec<(f64, usize)> {
+    let mut lat = Vec::new();
+    for rep in 0..reps + 3 {
+        let _: Option<TriggerResponse> = peer.call(
+            "/mtdp_node/reset",
+            "std_srvs",
+            "Trigger",
+            TriggerRequest::default(),
+            Duration::from_secs(5),
+        );
+        let n0 = chunks.lock().len();
+        step(10);
+        std::thread::sleep(Duration::from_millis(100));
+        let t = Instant::now();
+        step(20);
+        let end = t + timeout;
+        while chunks.lock().len() == n0 && Instant::now() < end {
+            std::thread::sleep(Duration::from_micros(200));
+        }
+        let got = chunks.lock().get(n0).map(|(at, c)| (*at, c.points.len()));
+        if let (Some((at, points)), true) = (got, rep >= 3) {
+            lat.push((at.duration_since(t).as_secs_f64() * 1e3, points));
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    lat
+}
+
+/// p50 and p99 of the latencies (ms); at least half of the rounds must have given a chunk.
+fn quantiles(lat: &[(f64, usize)], reps: usize, model: &str) -> (f64, f64) {
+    let mut ms: Vec<f64> = lat.iter().map(|(t, _)| *t).collect();
+    ms.sort_by(f64::total_cmp);
+    assert!(
+        !ms.is_empty() && ms.len() >= reps / 2,
+        "{model}: only {} chunks",
+        ms.len()
+    );
+    let q = |p: f64| ms[((p * ms.len() as f64).ceil() as usize).clamp(1, ms.len()) - 1];
+    (q(0.5), q(0.99))
 }
 
 fn make_image_checkpoint(dir: &Path, model: &str) -> PathBuf {
@@ -170,8 +192,7 @@ fn make_image_checkpoint(dir: &Path, model: &str) -> PathBuf {
 /// second -> the chunk.
 fn image_config(models: &str, reps: usize) {
     for (k, model) in models.split_whitespace().enumerate() {
-        let dir = std::env::temp_dir().join(format!("mtdp_bench_img_{}_{k}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = tmpdir(&format!("bench_img{k}"));
         let ckpt = make_image_checkpoint(&dir, model);
         let p = dir.join("node.yaml");
         std::fs::write(
@@ -182,61 +203,23 @@ fn image_config(models: &str, reps: usize) {
             ),
         )
         .unwrap();
-        let domain = domain_for(60 + k as u32);
-        let mut child = Command::new(env!("CARGO_BIN_EXE_mtdp_node"))
-            .args(["--ros-args", "--params-file"])
-            .arg(&p)
-            .env("ROS_DOMAIN_ID", domain.to_string())
-            .env("ROS_LOCALHOST_ONLY", "1")
-            .stdout(Stdio::null())
-            .spawn()
-            .unwrap();
-        let mut peer = Peer::new(domain);
-        let chunks = peer.collect::<JointTrajectory>("/mtdp_node/action_chunk", reliable(10));
-        let img = peer.publisher::<Image>("/top/image_raw", best_effort(2));
-        let js = peer.publisher::<JointState>("/joint_states", best_effort(10));
+        let mut s = serve(domain_for(60 + k as u32), &p);
+        let img = s.peer.publisher::<Image>("/top/image_raw", best_effort(2));
         let step = |v: u8| {
             let t = now_ns();
             img.publish(image(t, 96, 96, v)).unwrap();
-            js.publish(joints(t, &["agent_x", "agent_y"], &[100.0, 200.0]))
+            s.js.publish(joints(t, &["agent_x", "agent_y"], &[100.0, 200.0]))
                 .unwrap();
         };
-        let mut lat = Vec::new();
-        for rep in 0..reps + 3 {
-            let _: Option<TriggerResponse> = peer.call(
-                "/mtdp_node/reset",
-                "std_srvs",
-                "Trigger",
-                TriggerRequest::default(),
-                Duration::from_secs(5),
-            );
-            let n0 = chunks.lock().len();
-            step(10);
-            std::thread::sleep(Duration::from_millis(100));
-            let t = Instant::now();
-            step(20);
-            let end = t + Duration::from_secs(20);
-            while chunks.lock().len() == n0 && Instant::now() < end {
-                std::thread::sleep(Duration::from_micros(200));
-            }
-            if let Some((at, c)) = chunks.lock().get(n0).cloned() {
-                assert_eq!(c.points.len(), 8);
-                if rep >= 3 {
-                    lat.push(at.duration_since(t).as_secs_f64() * 1e3);
-                }
-            }
-            std::thread::sleep(Duration::from_millis(50));
-        }
-        let _ = child.kill();
-        let _ = child.wait();
-        lat.sort_by(f64::total_cmp);
-        assert!(lat.len() >= reps / 2, "{model}: only {} chunks", lat.len());
-        let q = |p: f64| lat[((p * lat.len() as f64).ceil() as usize).clamp(1, lat.len()) - 1];
+        let lat = measure(&mut s.peer, &s.chunks, reps, Duration::from_secs(20), step);
+        assert!(
+            lat.iter().all(|(_, points)| *points == 8),
+            "{model}: {lat:?}"
+        );
+        let (p50, p99) = quantiles(&lat, reps, model);
+        let min = lat.iter().map(|(t, _)| *t).fold(f64::INFINITY, f64::min);
         println!(
-            "LATENCY {model} image config (96x96 -> crop 84, ResNet-18 GN + SpatialSoftmax), DDIM 10: obs in -> chunk out p50 {:.1} ms, p99 {:.1} ms, min {:.1} ms ({} runs)",
-            q(0.5),
-            q(0.99),
-            lat[0],
+            "LATENCY {model} image config (96x96 -> crop 84, ResNet-18 GN + SpatialSoftmax), DDIM 10: obs in -> chunk out p50 {p50:.1} ms, p99 {p99:.1} ms, min {min:.1} ms ({} runs)",
             lat.len()
         );
     }
