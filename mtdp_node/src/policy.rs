@@ -33,6 +33,18 @@ pub struct ObsBatch {
     pub low_dim: BTreeMap<String, Tensor>,
 }
 
+/// Observations made ready for the image trunks ([`Policy::prepare_obs`]): the first To
+/// steps of B windows, flattened to B * To rows.
+#[derive(Clone, Debug)]
+pub struct PreparedObs {
+    pub b: usize,
+    pub to: usize,
+    /// Per camera: (B * To, 3, h, w), resized, cropped and mapped to the trunk's range.
+    pub images: Vec<Tensor>,
+    /// The low-dim entries, normalized and concatenated: (B * To, low_dim).
+    pub low: Option<Tensor>,
+}
+
 /// Options of one prediction.
 #[derive(Clone, Debug, Default)]
 pub struct PredictOptions {
@@ -67,6 +79,14 @@ pub struct TrainingInputs {
     /// (B,) u32.
     pub timesteps: Tensor,
     /// The noise (epsilon prediction) or the clean actions (sample prediction).
+    pub target: Tensor,
+}
+
+/// [`TrainingInputs`] with the observations prepared but not encoded ([`Policy::training_batch`]).
+pub struct TrainingBatch {
+    pub obs: PreparedObs,
+    pub noisy: Tensor,
+    pub timesteps: Tensor,
     pub target: Tensor,
 }
 
@@ -351,13 +371,27 @@ impl Policy {
         &self.device
     }
 
-    /// The condition (B, To, feature_dim) from the first To steps of each window.
+    /// The condition (B, To, feature_dim) from the first To steps of each window:
+    /// [`Self::prepare_obs`] then [`Self::encode_prepared`].
     pub fn encode_obs(
         &self,
         obs: &ObsBatch,
         train: bool,
         rng: Option<&mut StdRng>,
     ) -> Result<Tensor> {
+        let prep = self.prepare_obs(obs, train, rng)?;
+        self.encode_prepared(&prep, train)
+    }
+
+    /// Everything of [`Self::encode_obs`] before the image trunks: the first To steps of each
+    /// window, the low-dim entries normalized, the images preprocessed (resized, cropped, with
+    /// the random crops drawn from `rng` when `train`, and mapped to the trunk's range).
+    pub fn prepare_obs(
+        &self,
+        obs: &ObsBatch,
+        train: bool,
+        rng: Option<&mut StdRng>,
+    ) -> Result<PreparedObs> {
         let to = self.cfg.n_obs_steps;
         let mut batch = None;
         let mut check = |name: &str, t: &Tensor, inner: &[usize]| -> Result<usize> {
@@ -411,10 +445,10 @@ impl Policy {
         let low = if lows.is_empty() {
             None
         } else {
-            Some(Tensor::cat(&lows, 2)?)
+            Some(Tensor::cat(&lows, 2)?.reshape((b * to, ()))?)
         };
-        match &self.obs_encoder {
-            None => low.ok_or_else(|| Error::input("the observation has no low-dim entries")),
+        let images = match &self.obs_encoder {
+            None => vec![],
             Some(enc) => {
                 let flat: Vec<Tensor> = cams
                     .iter()
@@ -423,12 +457,23 @@ impl Policy {
                         Ok(t.reshape((b * to, d[2], d[3], d[4]))?)
                     })
                     .collect::<Result<_>>()?;
-                let low_flat = match &low {
-                    Some(l) => Some(l.reshape((b * to, ()))?),
-                    None => None,
-                };
                 let rng = rng.map(|r| r as &mut dyn rand::RngCore);
-                let f = enc.forward_t(&flat, low_flat.as_ref(), train, rng)?;
+                enc.preprocess_cameras(&flat, train, rng)?
+            }
+        };
+        Ok(PreparedObs { b, to, images, low })
+    }
+
+    /// The condition (B, To, feature_dim) of prepared observations (the image trunks run here).
+    pub fn encode_prepared(&self, prep: &PreparedObs, train: bool) -> Result<Tensor> {
+        let (b, to) = (prep.b, prep.to);
+        match &self.obs_encoder {
+            None => match &prep.low {
+                Some(l) => Ok(l.reshape((b, to, ()))?),
+                None => Err(Error::input("the observation has no low-dim entries")),
+            },
+            Some(enc) => {
+                let f = enc.encode_preprocessed(&prep.images, prep.low.as_ref(), train)?;
                 Ok(f.reshape((b, to, ()))?)
             }
         }
@@ -548,7 +593,25 @@ impl Policy {
         rng: &mut StdRng,
         train: bool,
     ) -> Result<TrainingInputs> {
-        let cond = self.encode_obs(obs, train, Some(rng))?;
+        let tb = self.training_batch(obs, action, rng, train)?;
+        Ok(TrainingInputs {
+            cond: self.encode_prepared(&tb.obs, train)?,
+            noisy: tb.noisy,
+            timesteps: tb.timesteps,
+            target: tb.target,
+        })
+    }
+
+    /// [`Self::training_inputs`] before the image trunks: the prepared observations instead
+    /// of the condition (the same draws from `rng`, in the same order).
+    pub fn training_batch(
+        &self,
+        obs: &ObsBatch,
+        action: &Tensor,
+        rng: &mut StdRng,
+        train: bool,
+    ) -> Result<TrainingBatch> {
+        let prep = self.prepare_obs(obs, train, Some(rng))?;
         let naction = self
             .normalizer
             .get("action")?
@@ -571,8 +634,8 @@ impl Policy {
             PredictionType::Epsilon => noise,
             PredictionType::Sample => naction,
         };
-        Ok(TrainingInputs {
-            cond,
+        Ok(TrainingBatch {
+            obs: prep,
             noisy,
             timesteps,
             target,

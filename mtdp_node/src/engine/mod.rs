@@ -7,12 +7,14 @@
 
 pub mod block;
 pub mod conv;
+pub mod conv2d;
 pub mod gemm;
 pub mod group_norm;
 pub mod math;
 pub mod net;
 pub mod ops;
 pub mod params;
+pub mod resnet;
 pub mod transformer;
 pub mod unet;
 

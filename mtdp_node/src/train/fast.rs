@@ -3,8 +3,9 @@
 //!
 //! The data side is shared with the reference engine: [`Policy::training_inputs`] draws the
 //! same noise and timesteps from the same per-step streams, so both engines see identical
-//! batches. An image policy's vision encoder still runs on candle autograd: the engine hands
-//! back d(cond), and the encoder's gradients come from one backward of `sum(cond * dcond)`.
+//! batches. An image policy's images are preprocessed there too (resize, the random crops,
+//! the image map); its trunks and heads run on the engine ([`crate::engine::resnet`]), which
+//! writes the condition rows and takes d(cond) back through them.
 
 use std::collections::{BTreeMap, HashMap};
 use std::ops::Range;
@@ -20,6 +21,7 @@ use crate::engine::net::{NetTape, Network};
 use crate::engine::ops::MaskRng;
 use crate::engine::optim::{FlatAdamW, FlatEma};
 use crate::engine::params::Layout;
+use crate::engine::resnet::{CameraBatch, VisionNet, VisionTape};
 use crate::engine::transformer::Input;
 use crate::policy::Policy;
 use crate::train::ema::EmaConfig;
@@ -30,6 +32,20 @@ use crate::{Error, Result};
 struct Worker {
     tape: NetTape,
     grads: Vec<f32>,
+    /// The image encoder's tape and the condition rows it wrote (image policies).
+    vision: VisionTape,
+    cond: Vec<f32>,
+}
+
+impl Worker {
+    fn new(net: &Network, len: usize) -> Self {
+        Self {
+            tape: net.tape(),
+            grads: vec![0.0; len],
+            vision: VisionTape::default(),
+            cond: vec![],
+        }
+    }
 }
 
 /// What a step of the fast engine reports.
@@ -46,6 +62,7 @@ pub struct FastBackend {
     net: Network,
     /// The action horizon (the UNet's sequence length).
     horizon: usize,
+    n_obs_steps: usize,
     layout: Layout,
     pub isa: Isa,
     params: Vec<f32>,
@@ -53,8 +70,12 @@ pub struct FastBackend {
     opt: FlatAdamW,
     ema: FlatEma,
     workers: Vec<Worker>,
-    /// The vision encoder's variables (trained through candle) and their ranges.
-    vision: Vec<(Range<usize>, Var)>,
+    /// The image encoder (image policies) and the image sizes its trunks see.
+    vision: Option<VisionNet>,
+    image_sizes: Vec<(usize, usize)>,
+    /// The image encoder's candle variables and their ranges, kept equal to the engine's
+    /// parameters after every step (the candle policy encodes validation batches).
+    vision_vars: Vec<(Range<usize>, Var)>,
 }
 
 /// Whether the fast engine trains `policy`'s network: every family, except diffusion_policy's
@@ -95,13 +116,20 @@ impl FastBackend {
             .collect();
         let layout = Layout::new(shapes.iter().map(|(k, s)| (k.as_str(), s.as_slice())));
         let net = Network::new(&policy.config().model, &layout)?;
+        let obs = &policy.config().obs;
+        let vision = VisionNet::new(obs, &layout)?;
+        let image_sizes = obs
+            .cameras
+            .iter()
+            .map(|c| c.crop.unwrap_or_else(|| c.pre_crop_size()))
+            .collect();
         let mut params = vec![0f32; layout.len()];
-        let mut vision = vec![];
+        let mut vision_vars = vec![];
         for s in layout.slots() {
             let v = &vars[&s.name];
             params[s.range.clone()].copy_from_slice(&tensor_values(v.as_tensor())?);
             if s.name.starts_with("obs_encoder.") {
-                vision.push((s.range.clone(), v.clone()));
+                vision_vars.push((s.range.clone(), v.clone()));
             }
         }
         let opt = FlatAdamW::new(&layout, adam);
@@ -109,12 +137,10 @@ impl FastBackend {
         Ok(Self {
             grads: vec![0.0; layout.len()],
             workers: (0..workers.max(1))
-                .map(|_| Worker {
-                    tape: net.tape(),
-                    grads: vec![0.0; layout.len()],
-                })
+                .map(|_| Worker::new(&net, layout.len()))
                 .collect(),
             horizon: policy.config().horizon,
+            n_obs_steps: policy.config().n_obs_steps,
             net,
             layout,
             isa,
@@ -122,6 +148,8 @@ impl FastBackend {
             opt,
             ema,
             vision,
+            image_sizes,
+            vision_vars,
         })
     }
 
@@ -148,7 +176,7 @@ impl FastBackend {
         n_shards: usize,
     ) -> Result<FastStep> {
         let start = Instant::now();
-        let (net, params, isa, vision) = (&self.net, &self.params, self.isa, &self.vision);
+        let (net, params, isa, vision) = (&self.net, &self.params, self.isa, self.vision.as_ref());
         let make = &make;
 
         let run = move |k: usize, w: &mut Worker| {
@@ -208,7 +236,7 @@ impl FastBackend {
 
     /// Copies the vision encoder's parameters into its candle variables.
     fn sync_vision(&self) -> Result<()> {
-        for (r, v) in &self.vision {
+        for (r, v) in &self.vision_vars {
             v.set(&Tensor::from_slice(
                 &self.params[r.clone()],
                 v.dims(),
@@ -292,15 +320,17 @@ impl FastBackend {
     pub fn set_workers(&mut self, n: usize) {
         let len = self.layout.len();
         let net = &self.net;
-        self.workers.resize_with(n.max(1), || Worker {
-            tape: net.tape(),
-            grads: vec![0.0; len],
-        });
+        self.workers.resize_with(n.max(1), || Worker::new(net, len));
     }
 
     /// Multiply-adds of one training step's dense layers per sample (forward + backward).
     pub fn macs_per_sample(&self) -> f64 {
-        3.0 * self.net.forward_macs(1, self.horizon)
+        let to = self.n_obs_steps;
+        let vision = self
+            .vision
+            .as_ref()
+            .map_or(0.0, |v| v.forward_macs(to, &self.image_sizes));
+        3.0 * (self.net.forward_macs(1, self.horizon) + vision)
     }
 }
 
@@ -309,10 +339,15 @@ pub struct ShardData {
     pub b: usize,
     pub sample: Vec<f32>,
     pub t: Vec<f32>,
+    /// The condition rows (b, To, F); empty for an image policy, whose rows the engine's
+    /// image encoder writes from `images` and `low`.
     pub cond: Vec<f32>,
     pub target: Vec<f32>,
-    /// The condition tensor with the vision encoder's graph (image policies).
-    pub cond_graph: Option<Tensor>,
+    /// Per camera: the preprocessed images of the b * To observation steps, channel-last
+    /// (b * To, h, w, 3), with h and w.
+    pub images: Vec<(Vec<f32>, usize, usize)>,
+    /// The normalized low-dim rows (b * To, low_dim) of an image policy.
+    pub low: Vec<f32>,
     pub drop_seed: u64,
 }
 
@@ -327,20 +362,40 @@ impl ShardData {
     ) -> Result<Self> {
         let mut rng = StdRng::seed_from_u64(seed);
         crate::nn::seed_dropout(drop_seed);
-        let ti = policy.training_inputs(obs, act, &mut rng, true)?;
+        let tb = policy.training_batch(obs, act, &mut rng, true)?;
+        let (cond, images, low) = if tb.obs.images.is_empty() {
+            let cond = policy.encode_prepared(&tb.obs, true)?;
+            (tensor_values(&cond)?, vec![], vec![])
+        } else {
+            let images = tb
+                .obs
+                .images
+                .iter()
+                .map(|x| {
+                    let (_, _, h, w) = x.dims4()?;
+                    Ok((tensor_values(&x.permute((0, 2, 3, 1))?)?, h, w))
+                })
+                .collect::<Result<_>>()?;
+            let low = match &tb.obs.low {
+                Some(l) => tensor_values(l)?,
+                None => vec![],
+            };
+            (vec![], images, low)
+        };
         Ok(Self {
             b: act.dim(0)?,
-            sample: tensor_values(&ti.noisy)?,
-            t: tensor_values(&ti.timesteps)?,
-            cond: tensor_values(&ti.cond)?,
-            target: tensor_values(&ti.target)?,
-            cond_graph: policy.config().obs.has_images().then_some(ti.cond),
+            sample: tensor_values(&tb.noisy)?,
+            t: tensor_values(&tb.timesteps)?,
+            cond,
+            target: tensor_values(&tb.target)?,
+            images,
+            low,
             drop_seed,
         })
     }
 
-    /// The batch `idx` of `data` through the policy's data side (normalizer, vision encoder,
-    /// noise, timesteps), drawing from `StdRng(seed)`.
+    /// The batch `idx` of `data` through the policy's data side (normalizer, image
+    /// preprocessing, noise, timesteps), drawing from `StdRng(seed)`.
     pub fn from_dataset(
         policy: &Policy,
         data: &SequenceDataset,
@@ -358,16 +413,41 @@ fn shard(
     net: &Network,
     params: &[f32],
     isa: Isa,
-    vision: &[(Range<usize>, Var)],
+    vision: Option<&VisionNet>,
     d: &ShardData,
     w: &mut Worker,
 ) -> Result<(f64, usize, f64)> {
     let tp = Instant::now();
+    let vision = match vision {
+        Some(v) if !d.images.is_empty() => {
+            let cams: Vec<CameraBatch> = d
+                .images
+                .iter()
+                .map(|(px, h, wd)| CameraBatch {
+                    pixels: px,
+                    h: *h,
+                    w: *wd,
+                })
+                .collect();
+            let n = cams[0].pixels.len() / (3 * cams[0].h * cams[0].w).max(1);
+            v.forward(isa, params, &cams, &d.low, n, &mut w.cond, &mut w.vision)?;
+            Some(v)
+        }
+        Some(_) => {
+            return Err(Error::input(
+                "fast engine: an image policy's batch has no images",
+            ))
+        }
+        None => {
+            w.cond.clone_from(&d.cond);
+            None
+        }
+    };
     let input = Input {
         b: d.b,
         sample: &d.sample,
         t: &d.t,
-        cond: Some(&d.cond),
+        cond: Some(&w.cond),
     };
     let mut mrng = MaskRng::new(d.drop_seed);
     net.forward(isa, params, &input, &mut w.tape, Some(&mut mrng))?;
@@ -383,7 +463,6 @@ fn shard(
     let loss = loss / n;
     let t_fwd = tp.elapsed().as_secs_f64();
     w.grads.iter_mut().for_each(|g| *g = 0.0);
-    let graph = d.cond_graph.as_ref().filter(|_| !vision.is_empty());
     net.backward(
         isa,
         params,
@@ -391,21 +470,173 @@ fn shard(
         &dpred,
         &mut w.grads,
         &mut w.tape,
-        graph.is_some(),
+        vision.is_some(),
     )?;
-    if let Some(cond) = graph {
-        let dcond = Tensor::from_slice(w.tape.dcond(), cond.dims(), &Device::Cpu)?;
-        let surrogate = (cond * dcond)?.sum_all()?;
-        let gs = surrogate.backward()?;
-        for (r, v) in vision {
-            if let Some(g) = gs.get(v.as_tensor()) {
-                let g = tensor_values(g)?;
-                w.grads[r.clone()]
-                    .iter_mut()
-                    .zip(&g)
-                    .for_each(|(a, b)| *a += b);
-            }
-        }
+    if let Some(v) = vision {
+        v.backward(isa, params, w.tape.dcond(), &mut w.grads, &mut w.vision)?;
     }
     Ok((loss, d.b, t_fwd))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{CameraSpec, PolicyConfig};
+    use crate::engine::gemm::Precision;
+    use crate::model::ModelConfig;
+    use crate::normalizer::{Affine, LinearNormalizer};
+    use crate::policy::{randn, ObsBatch};
+    use crate::vision::{PoolHead, VisionConfig};
+
+    /// A tiny MTDP policy from two cameras (one random-cropped) and a low-dim entry, no dropout;
+    /// the images are large enough for 2x2 feature maps (a softmax over one position passes no
+    /// gradient).
+    fn image_policy() -> PolicyConfig {
+        let mut cfg = crate::presets::policy_config("tiny", "mtdp").unwrap();
+        let cam = |name: &str, h: usize, w: usize, crop: Option<(usize, usize)>| CameraSpec {
+            name: name.into(),
+            height: h,
+            width: w,
+            crop,
+            resize: None,
+            resize_antialias: true,
+            center_rounding: Default::default(),
+        };
+        cfg.obs.cameras = vec![
+            cam("image", 40, 40, Some((36, 36))),
+            cam("wrist", 48, 40, None),
+        ];
+        cfg.obs.vision = Some(VisionConfig {
+            pool: PoolHead::SpatialSoftmax {
+                num_keypoints: 4,
+                out_dim: 8,
+                temperature: 1.0,
+            },
+            width: 16,
+            ..Default::default()
+        });
+        let cond_dim = cfg.obs.feature_dim();
+        let ModelConfig::Mtdp(m) = &mut cfg.model else {
+            panic!("the tiny mtdp preset is not mtdp");
+        };
+        m.dims.cond_dim = cond_dim;
+        m.dims.p_drop_attn = 0.0;
+        m.dims.p_drop_emb = 0.0;
+        cfg
+    }
+
+    /// A whole step of an image policy on the engine (two data-parallel shards, the image
+    /// side prepared by the policy, the trunks on the engine) gives the gradients of candle's
+    /// loss over the same batches, for every parameter: the transformer's and each camera's
+    /// trunk and head.
+    #[test]
+    fn image_policy_step_matches_the_reference_engine() {
+        let cfg = image_policy();
+        let dev = Device::Cpu;
+        let mut norm = LinearNormalizer::default();
+        norm.insert("action", Affine::identity(cfg.action_dim, &dev).unwrap());
+        for l in &cfg.obs.low_dim {
+            norm.insert(l.name.clone(), Affine::identity(l.dim, &dev).unwrap());
+        }
+        let (policy, vm) = Policy::init_trainable(cfg.clone(), norm, 5, &dev).unwrap();
+        let vars: BTreeMap<String, Var> = vm
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
+        // every weight random, so the zero-initialised gates pass d(cond) back to the trunks
+        let mut rng = StdRng::seed_from_u64(9);
+        for (k, v) in &vars {
+            let r = randn(&mut rng, v.dims(), &dev).unwrap();
+            let r = match v.rank() {
+                1 if k.ends_with(".weight") => r.affine(0.2, 1.0).unwrap(),
+                1 => r.affine(0.2, 0.0).unwrap(),
+                _ => {
+                    let fan_in: usize = v.dims()[1..].iter().product();
+                    r.affine((1.0 / fan_in as f64).sqrt(), 0.0).unwrap()
+                }
+            };
+            v.set(&r).unwrap();
+        }
+        let isa = Isa::best(Precision::F32).unwrap();
+        let mut fast = FastBackend::new(
+            &policy,
+            &vars,
+            isa,
+            2,
+            AdamWConfig::default(),
+            EmaConfig::default(),
+        )
+        .unwrap();
+        let batch = |b: usize, rng: &mut StdRng| {
+            let mut obs = ObsBatch::default();
+            for c in &cfg.obs.cameras {
+                let x = randn(rng, &[b, cfg.n_obs_steps, 3, c.height, c.width], &dev).unwrap();
+                let x = x.affine(0.25, 0.5).unwrap().clamp(0f32, 1f32).unwrap();
+                obs.images.insert(c.name.clone(), x);
+            }
+            for l in &cfg.obs.low_dim {
+                let x = randn(rng, &[b, cfg.n_obs_steps, l.dim], &dev).unwrap();
+                obs.low_dim.insert(l.name.clone(), x);
+            }
+            let act = randn(rng, &[b, cfg.horizon, cfg.action_dim], &dev).unwrap();
+            (obs, act)
+        };
+        let shards = [batch(3, &mut rng), batch(2, &mut rng)];
+        let seeds = [(11u64, 0u64), (12, 1)];
+        let st = fast
+            .compute_with(
+                |k| ShardData::from_obs(&policy, &shards[k].0, &shards[k].1, seeds[k]),
+                2,
+            )
+            .unwrap();
+        // the reference: the sample-weighted mean of the shards' losses, one backward
+        let mut loss: Option<Tensor> = None;
+        for (k, (obs, act)) in shards.iter().enumerate() {
+            let mut r = StdRng::seed_from_u64(seeds[k].0);
+            let l = (policy.loss(obs, act, &mut r).unwrap() * (act.dim(0).unwrap() as f64 / 5.0))
+                .unwrap();
+            loss = Some(match loss {
+                Some(a) => (a + l).unwrap(),
+                None => l,
+            });
+        }
+        let loss = loss.unwrap();
+        let want_loss = loss.to_scalar::<f32>().unwrap() as f64;
+        assert!(
+            (st.loss - want_loss).abs() < 1e-5 * want_loss.max(1.0),
+            "loss {} vs reference {want_loss}",
+            st.loss
+        );
+        let grads = loss.backward().unwrap();
+        let mut vision_params = 0;
+        for s in fast.layout.slots() {
+            let want = tensor_values(grads.get(vars[&s.name].as_tensor()).unwrap()).unwrap();
+            let got = &fast.grads[s.range.clone()];
+            let d = got
+                .iter()
+                .zip(&want)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0f32, f32::max);
+            let scale = want.iter().map(|x| x.abs()).fold(1f32, f32::max);
+            assert!(
+                d / scale < 1e-4,
+                "gradient of {} off by {} (relative)",
+                s.name,
+                d / scale
+            );
+            if s.name.starts_with("obs_encoder.") {
+                vision_params += 1;
+                assert!(
+                    want.iter().any(|&x| x != 0.0) || s.name.ends_with(".pool.nets.bias"),
+                    "{} has no gradient: the check would pass trivially",
+                    s.name
+                );
+            }
+        }
+        // two trunks of 60 tensors, two heads of 4
+        assert_eq!(vision_params, 2 * (60 + 4));
+    }
 }

@@ -195,13 +195,27 @@ impl ObsEncoder {
     /// `images[i]` is camera i's batch (N, 3, height, width) in [0, 1]; `low_dim` is (N, D),
     /// already normalized, required when the spec has low-dim entries. `rng` draws the random
     /// crops and is required when `train` is set and a camera crops.
+    /// [`Self::preprocess_cameras`] then [`Self::encode_preprocessed`].
     pub fn forward_t(
         &self,
         images: &[Tensor],
         low_dim: Option<&Tensor>,
         train: bool,
-        mut rng: Option<&mut dyn RngCore>,
+        rng: Option<&mut dyn RngCore>,
     ) -> Result<Tensor> {
+        let xs = self.preprocess_cameras(images, train, rng)?;
+        self.encode_preprocessed(&xs, low_dim, train)
+    }
+
+    /// Steps 1-4 of the pipeline for every camera (shape check, resize, crop, image map):
+    /// the trunks' inputs (N, 3, h, w), camera by camera (the random crops are drawn from
+    /// `rng` in that order).
+    pub fn preprocess_cameras(
+        &self,
+        images: &[Tensor],
+        train: bool,
+        mut rng: Option<&mut dyn RngCore>,
+    ) -> Result<Vec<Tensor>> {
         if images.len() != self.cameras.len() {
             return Err(Error::input(format!(
                 "expected {} camera image batches ({}), got {}",
@@ -210,7 +224,34 @@ impl ObsEncoder {
                 images.len()
             )));
         }
-        let n = match (images.first(), low_dim) {
+        let n = match images.first() {
+            Some(x) => x.dim(0)?,
+            None => return Ok(vec![]),
+        };
+        images
+            .iter()
+            .enumerate()
+            .map(|(i, x)| self.preprocess(i, x, n, train, reborrow(&mut rng)))
+            .collect()
+    }
+
+    /// Step 5 and the layout: the trunks and heads over preprocessed images (what
+    /// [`Self::preprocess_cameras`] returns), then the low-dim vector appended.
+    pub fn encode_preprocessed(
+        &self,
+        xs: &[Tensor],
+        low_dim: Option<&Tensor>,
+        train: bool,
+    ) -> Result<Tensor> {
+        if xs.len() != self.cameras.len() {
+            return Err(Error::input(format!(
+                "expected {} preprocessed camera batches ({}), got {}",
+                self.cameras.len(),
+                self.camera_names(),
+                xs.len()
+            )));
+        }
+        let n = match (xs.first(), low_dim) {
             (Some(x), _) => x.dim(0)?,
             (None, Some(l)) => l.dim(0)?,
             (None, None) => {
@@ -222,25 +263,19 @@ impl ObsEncoder {
         let mut parts = Vec::with_capacity(self.cameras.len() + 1);
         if self.nets.len() == 1 && self.cameras.len() > 1 {
             // Shared trunk: one pass over all cameras when their crops have the same size.
-            let xs = images
-                .iter()
-                .enumerate()
-                .map(|(i, x)| self.preprocess(i, x, n, train, reborrow(&mut rng)))
-                .collect::<Result<Vec<_>>>()?;
             if xs.iter().all(|x| x.dims() == xs[0].dims()) {
-                let f = self.nets[0].forward_t(&Tensor::cat(&xs, 0)?, train)?;
+                let f = self.nets[0].forward_t(&Tensor::cat(xs, 0)?, train)?;
                 for i in 0..xs.len() {
                     parts.push(f.narrow(0, i * n, n)?);
                 }
             } else {
-                for x in &xs {
+                for x in xs {
                     parts.push(self.nets[0].forward_t(x, train)?);
                 }
             }
         } else {
-            for (i, x) in images.iter().enumerate() {
-                let x = self.preprocess(i, x, n, train, reborrow(&mut rng))?;
-                parts.push(self.nets[i].forward_t(&x, train)?);
+            for (i, x) in xs.iter().enumerate() {
+                parts.push(self.nets[i].forward_t(x, train)?);
             }
         }
         match low_dim {

@@ -1,0 +1,308 @@
+//! 2-D convolutions on the engine (the ResNet trunk's `Conv2d`: any square kernel, stride and
+//! zero padding, with or without bias) as one im2col GEMM over a batch, with the backward.
+//!
+//! Activations are channel-last, `(n, h, w, c)` row-major (a row of `c` values per pixel), so
+//! one tap of a window is `c` contiguous values and the im2col matrix is built from row copies
+//! (a whole kernel row at a time where the stride is 1). The weights are repacked once per
+//! step from PyTorch's `(out, in, kh, kw)` into the matching `(out, kh, kw, in)` order; the
+//! weight gradient is unpacked back.
+
+use std::ops::Range;
+
+use super::gemm::{gemm, Isa, Trans};
+use super::params::Layout;
+use crate::{Error, Result};
+
+/// A `Conv2d(c_in, c_out, k, stride, pad)` over weights in the flat buffer.
+#[derive(Clone, Debug)]
+pub struct Conv2d {
+    w: Range<usize>,
+    b: Option<Range<usize>>,
+    pub c_in: usize,
+    pub c_out: usize,
+    k: usize,
+    stride: usize,
+    pad: usize,
+}
+
+/// What the forward keeps for the backward: the im2col matrix, the repacked weights and the
+/// input size.
+#[derive(Clone, Debug, Default)]
+pub struct Conv2dTape {
+    col: Vec<f32>,
+    w: Vec<f32>,
+    n: usize,
+    h: usize,
+    wd: usize,
+}
+
+/// The backward's scratch, shared by every convolution of a network.
+#[derive(Clone, Debug, Default)]
+pub struct Conv2dScratch {
+    dcol: Vec<f32>,
+    dw: Vec<f32>,
+}
+
+impl Conv2dTape {
+    /// The batch of the last forward.
+    pub fn batch(&self) -> usize {
+        self.n
+    }
+}
+
+impl Conv2d {
+    /// `<prefix>.weight` (c_out, c_in, k, k), and `<prefix>.bias` (c_out) when `bias`.
+    pub fn new(
+        l: &Layout,
+        prefix: &str,
+        (c_in, c_out, k): (usize, usize, usize),
+        stride: usize,
+        pad: usize,
+        bias: bool,
+    ) -> Result<Self> {
+        if k == 0 || stride == 0 || c_in == 0 || c_out == 0 {
+            return Err(Error::config(format!(
+                "fast engine: convolution `{prefix}` has kernel {k}, stride {stride}, \
+                 channels {c_in} -> {c_out}"
+            )));
+        }
+        Ok(Self {
+            w: l.range(&format!("{prefix}.weight"), &[c_out, c_in, k, k])?,
+            b: if bias {
+                Some(l.range(&format!("{prefix}.bias"), &[c_out])?)
+            } else {
+                None
+            },
+            c_in,
+            c_out,
+            k,
+            stride,
+            pad,
+        })
+    }
+
+    /// Output size for an `h x w` input.
+    pub fn out_size(&self, h: usize, w: usize) -> (usize, usize) {
+        let f = |n: usize| (n + 2 * self.pad).saturating_sub(self.k) / self.stride + 1;
+        (f(h), f(w))
+    }
+
+    /// Width of an im2col row.
+    fn col_width(&self) -> usize {
+        self.k * self.k * self.c_in
+    }
+
+    /// `(out, in, kh, kw)` -> `(out, kh, kw, in)`.
+    fn repack(&self, p: &[f32], out: &mut Vec<f32>) {
+        let w = &p[self.w.clone()];
+        let (ci, co, kk) = (self.c_in, self.c_out, self.k * self.k);
+        out.resize(co * kk * ci, 0.0);
+        for o in 0..co {
+            for c in 0..ci {
+                for j in 0..kk {
+                    out[(o * kk + j) * ci + c] = w[(o * ci + c) * kk + j];
+                }
+            }
+        }
+    }
+
+    /// Adds the GEMM-ordered weight gradient `dw` into `g` in PyTorch's order.
+    fn unpack_add(&self, dw: &[f32], g: &mut [f32]) {
+        let g = &mut g[self.w.clone()];
+        let (ci, co, kk) = (self.c_in, self.c_out, self.k * self.k);
+        for o in 0..co {
+            for c in 0..ci {
+                for j in 0..kk {
+                    g[(o * ci + c) * kk + j] += dw[(o * kk + j) * ci + c];
+                }
+            }
+        }
+    }
+
+    /// For output coordinate `o` along one axis of length `len`: the first input index of
+    /// the window (may be negative) and the taps `lo..hi` that fall inside the input.
+    #[inline]
+    fn taps(&self, o: usize, len: usize) -> (isize, usize, usize) {
+        let start = (o * self.stride) as isize - self.pad as isize;
+        let lo = (-start).max(0) as usize;
+        let hi = ((len as isize - start).max(0) as usize).min(self.k);
+        (start, lo, hi.max(lo))
+    }
+
+    /// The im2col matrix of `x` (n, h, w, c_in) into `col` (n * ho * wo, k * k * c_in).
+    fn im2col(&self, x: &[f32], n: usize, h: usize, w: usize, col: &mut Vec<f32>) {
+        let (ci, k) = (self.c_in, self.k);
+        let (ho, wo) = self.out_size(h, w);
+        let cw = self.col_width();
+        col.resize(n * ho * wo * cw, 0.0);
+        for bi in 0..n {
+            let xs = &x[bi * h * w * ci..(bi + 1) * h * w * ci];
+            for oy in 0..ho {
+                let (sy, ylo, yhi) = self.taps(oy, h);
+                for ox in 0..wo {
+                    let (sx, xlo, xhi) = self.taps(ox, w);
+                    let r = (bi * ho + oy) * wo + ox;
+                    let dst = &mut col[r * cw..(r + 1) * cw];
+                    for ky in 0..k {
+                        let row = &mut dst[ky * k * ci..(ky + 1) * k * ci];
+                        if ky < ylo || ky >= yhi {
+                            row.fill(0.0);
+                            continue;
+                        }
+                        let iy = (sy + ky as isize) as usize;
+                        row[..xlo * ci].fill(0.0);
+                        row[xhi * ci..].fill(0.0);
+                        if xhi > xlo {
+                            let ix0 = (sx + xlo as isize) as usize;
+                            if self.stride == 1 {
+                                let s = (iy * w + ix0) * ci;
+                                row[xlo * ci..xhi * ci]
+                                    .copy_from_slice(&xs[s..s + (xhi - xlo) * ci]);
+                            } else {
+                                for kx in xlo..xhi {
+                                    let s = (iy * w + (sx + kx as isize) as usize) * ci;
+                                    row[kx * ci..(kx + 1) * ci].copy_from_slice(&xs[s..s + ci]);
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// Adds the im2col gradient `dcol` into `dx` (n, h, w, c_in).
+    fn col2im(&self, dcol: &[f32], n: usize, h: usize, w: usize, dx: &mut [f32]) {
+        let (ci, k) = (self.c_in, self.k);
+        let (ho, wo) = self.out_size(h, w);
+        let cw = self.col_width();
+        for bi in 0..n {
+            let xs = &mut dx[bi * h * w * ci..(bi + 1) * h * w * ci];
+            for oy in 0..ho {
+                let (sy, ylo, yhi) = self.taps(oy, h);
+                for ox in 0..wo {
+                    let (sx, xlo, xhi) = self.taps(ox, w);
+                    let r = (bi * ho + oy) * wo + ox;
+                    let src = &dcol[r * cw..(r + 1) * cw];
+                    for ky in ylo..yhi {
+                        let iy = (sy + ky as isize) as usize;
+                        for kx in xlo..xhi {
+                            let s = (iy * w + (sx + kx as isize) as usize) * ci;
+                            let d = &src[(ky * k + kx) * ci..(ky * k + kx + 1) * ci];
+                            xs[s..s + ci].iter_mut().zip(d).for_each(|(a, v)| *a += v);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// `y` (n, ho, wo, c_out) from `x` (n, h, w, c_in); keeps what the backward needs.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward(
+        &self,
+        isa: Isa,
+        p: &[f32],
+        x: &[f32],
+        (n, h, w): (usize, usize, usize),
+        y: &mut [f32],
+        tape: &mut Conv2dTape,
+    ) {
+        let (ho, wo) = self.out_size(h, w);
+        let (rows, cw, co) = (n * ho * wo, self.col_width(), self.c_out);
+        (tape.n, tape.h, tape.wd) = (n, h, w);
+        self.im2col(x, n, h, w, &mut tape.col);
+        self.repack(p, &mut tape.w);
+        gemm(
+            isa,
+            Trans::N,
+            Trans::T,
+            rows,
+            co,
+            cw,
+            &tape.col,
+            cw,
+            &tape.w,
+            cw,
+            y,
+            co,
+            false,
+        );
+        if let Some(b) = &self.b {
+            let bias = &p[b.clone()];
+            for r in y[..rows * co].chunks_exact_mut(co) {
+                r.iter_mut().zip(bias).for_each(|(y, b)| *y += b);
+            }
+        }
+    }
+
+    /// From `dy` (n, ho, wo, c_out): adds the weight (and bias) gradients into `g` and, when
+    /// `dx` is given, writes (or adds, with `acc_dx`) the input gradient (n, h, w, c_in).
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward(
+        &self,
+        isa: Isa,
+        tape: &Conv2dTape,
+        dy: &[f32],
+        dx: Option<&mut [f32]>,
+        acc_dx: bool,
+        g: &mut [f32],
+        s: &mut Conv2dScratch,
+    ) {
+        let (n, h, w) = (tape.n, tape.h, tape.wd);
+        let (ho, wo) = self.out_size(h, w);
+        let (rows, cw, co) = (n * ho * wo, self.col_width(), self.c_out);
+        if let Some(b) = &self.b {
+            let gb = &mut g[b.clone()];
+            for r in dy[..rows * co].chunks_exact(co) {
+                gb.iter_mut().zip(r).for_each(|(g, d)| *g += d);
+            }
+        }
+        s.dw.resize(co * cw, 0.0);
+        gemm(
+            isa,
+            Trans::T,
+            Trans::N,
+            co,
+            cw,
+            rows,
+            dy,
+            co,
+            &tape.col,
+            cw,
+            &mut s.dw,
+            cw,
+            false,
+        );
+        self.unpack_add(&s.dw, g);
+        if let Some(dx) = dx {
+            s.dcol.resize(rows * cw, 0.0);
+            gemm(
+                isa,
+                Trans::N,
+                Trans::N,
+                rows,
+                cw,
+                co,
+                dy,
+                co,
+                &tape.w,
+                cw,
+                &mut s.dcol,
+                cw,
+                false,
+            );
+            let dx = &mut dx[..n * h * w * self.c_in];
+            if !acc_dx {
+                dx.fill(0.0);
+            }
+            self.col2im(&s.dcol, n, h, w, dx);
+        }
+    }
+
+    /// Multiply-adds of one forward over `n` images of `h x w`.
+    pub fn macs(&self, n: usize, h: usize, w: usize) -> f64 {
+        let (ho, wo) = self.out_size(h, w);
+        (n * ho * wo * self.c_out * self.col_width()) as f64
+    }
+}

@@ -1,0 +1,229 @@
+//! The engine's image encoder (`mtdp::engine::resnet`) computes what candle autograd computes
+//! through `mtdp::vision::ObsEncoder`: the ResNet-18 GroupNorm trunk at a narrow width, both
+//! heads (SpatialSoftmax with a temperature, global average), one trunk per camera or one
+//! shared, images of odd and unequal sizes, every weight random. The condition rows equal the
+//! candle encoder's output and every parameter's gradient equals `loss.backward()`'s: f32
+//! GEMM paths within 1e-4 relative per tensor (max abs difference over max(1, max |ref|)),
+//! bf16 paths within [`BF16_TOL`].
+
+use std::collections::BTreeMap;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use mtdp::config::{CameraSpec, LowDimSpec, ObsSpec};
+use mtdp::engine::gemm::{Isa, Precision};
+use mtdp::engine::params::Layout;
+use mtdp::engine::resnet::{CameraBatch, VisionNet, VisionTape};
+use mtdp::policy::randn;
+use mtdp::vision::{ObsEncoder, PoolHead, VisionConfig, VisionNorm};
+
+/// As in `engine_grad.rs`: bf16 inputs are off by up to 2^-9 relative; a gradient through the
+/// trunk's ~20 layers carries a few percent of its largest entry at most.
+const BF16_TOL: f32 = 5e-2;
+
+fn camera(name: &str, height: usize, width: usize) -> CameraSpec {
+    CameraSpec {
+        name: name.into(),
+        height,
+        width,
+        crop: None,
+        resize: None,
+        resize_antialias: true,
+        center_rounding: Default::default(),
+    }
+}
+
+fn spec(cameras: Vec<CameraSpec>, pool: PoolHead, share: bool, width: usize) -> ObsSpec {
+    ObsSpec {
+        cameras,
+        low_dim: vec![LowDimSpec {
+            name: "agent_pos".into(),
+            dim: 3,
+        }],
+        vision: Some(VisionConfig {
+            norm: VisionNorm::GroupNorm,
+            pool,
+            share_rgb_model: share,
+            width,
+            image_norm: Default::default(),
+        }),
+    }
+}
+
+fn values(t: &Tensor) -> Vec<f32> {
+    t.to_dtype(DType::F32)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap()
+}
+
+/// max |a - b| / max(1, max |b|)
+fn rel(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    let d = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max);
+    d / b.iter().map(|x| x.abs()).fold(1f32, f32::max)
+}
+
+/// (N, 3, H, W) in [0, 1] -> the trunk's input, channel-last and mapped by `2x - 1`.
+fn nhwc(t: &Tensor) -> Vec<f32> {
+    values(&t.affine(2.0, -1.0).unwrap().permute((0, 2, 3, 1)).unwrap())
+}
+
+fn check(name: &str, spec: &ObsSpec, n: usize, seed: u64) {
+    let dev = Device::Cpu;
+    let vm = VarMap::new();
+    let enc = ObsEncoder::new(
+        spec,
+        VarBuilder::from_varmap(&vm, DType::F32, &dev).pp("obs_encoder"),
+    )
+    .unwrap();
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(seed);
+    let vars: BTreeMap<String, candle_core::Var> = vm
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    // every weight random: norm scales around 1, shifts and the heads' biases around 0,
+    // convolutions and linears at He scale (so activations neither vanish nor explode)
+    for (k, v) in &vars {
+        let r = randn(&mut rng, v.dims(), &dev).unwrap();
+        let r = if v.rank() == 1 && k.ends_with(".weight") {
+            r.affine(0.2, 1.0).unwrap()
+        } else if v.rank() == 1 {
+            (r * 0.2).unwrap()
+        } else {
+            let fan_in: usize = v.dims()[1..].iter().product();
+            (r * (2.0 / fan_in as f64).sqrt()).unwrap()
+        };
+        v.set(&r).unwrap();
+    }
+    let images: Vec<Tensor> = spec
+        .cameras
+        .iter()
+        .map(|c| {
+            let r = randn(&mut rng, &[n, 3, c.height, c.width], &dev).unwrap();
+            r.affine(0.25, 0.5).unwrap().clamp(0f32, 1f32).unwrap()
+        })
+        .collect();
+    let low = randn(&mut rng, &[n, 3], &dev).unwrap();
+    let out = enc.forward_t(&images, Some(&low), true, None).unwrap();
+    let f = out.dim(1).unwrap();
+    let r = randn(&mut rng, &[n, f], &dev).unwrap();
+    let grads = (&out * &r).unwrap().sum_all().unwrap().backward().unwrap();
+
+    let shapes: Vec<(String, Vec<usize>)> = vars
+        .iter()
+        .map(|(k, v)| (k.clone(), v.dims().to_vec()))
+        .collect();
+    let layout = Layout::new(shapes.iter().map(|(k, s)| (k.as_str(), s.as_slice())));
+    let net = VisionNet::new(spec, &layout).unwrap().unwrap();
+    assert_eq!(net.feature_dim(), f);
+    let mut p = vec![0f32; layout.len()];
+    for s in layout.slots() {
+        p[s.range.clone()].copy_from_slice(&values(vars[&s.name].as_tensor()));
+    }
+    let pixels: Vec<Vec<f32>> = images.iter().map(nhwc).collect();
+    let batches: Vec<CameraBatch> = pixels
+        .iter()
+        .zip(&spec.cameras)
+        .map(|(px, c)| CameraBatch {
+            pixels: px,
+            h: c.height,
+            w: c.width,
+        })
+        .collect();
+    let (want_out, dcond) = (values(&out), values(&r));
+    let mut ran = vec![];
+    for isa in Isa::available() {
+        let tol = match isa.precision() {
+            Precision::F32 => 1e-4,
+            Precision::Bf16 => BF16_TOL,
+        };
+        let mut tape = VisionTape::default();
+        let mut cond = vec![];
+        let mut g = vec![0f32; layout.len()];
+        // twice: the second pass reuses the tape's buffers and must give the same result
+        for _ in 0..2 {
+            g.iter_mut().for_each(|v| *v = 0.0);
+            net.forward(isa, &p, &batches, &values(&low), n, &mut cond, &mut tape)
+                .unwrap();
+            net.backward(isa, &p, &dcond, &mut g, &mut tape).unwrap();
+        }
+        let e = rel(&cond, &want_out);
+        assert!(
+            e < tol,
+            "{name} [{}]: condition rows off by {e}",
+            isa.name()
+        );
+        let mut worst = (0f32, String::new());
+        for s in layout.slots() {
+            let want = values(grads.get(vars[&s.name].as_tensor()).unwrap());
+            let e = rel(&g[s.range.clone()], &want);
+            assert!(
+                e < tol,
+                "{name} [{}]: gradient of {} off by {e} (tolerance {tol})",
+                isa.name(),
+                s.name
+            );
+            if e > worst.0 {
+                worst = (e, s.name.clone());
+            }
+        }
+        ran.push(format!(
+            "{} (worst {:.1e}, {})",
+            isa.name(),
+            worst.0,
+            worst.1
+        ));
+    }
+    eprintln!("{name}: {}", ran.join("; "));
+}
+
+#[test]
+fn two_cameras_spatial_softmax_with_temperature() {
+    let s = spec(
+        vec![camera("agentview", 40, 40), camera("wrist", 48, 36)],
+        PoolHead::SpatialSoftmax {
+            num_keypoints: 8,
+            out_dim: 12,
+            temperature: 0.7,
+        },
+        false,
+        16,
+    );
+    check("two cameras, SpatialSoftmax", &s, 3, 1);
+}
+
+#[test]
+fn shared_trunk_global_average_on_odd_sizes() {
+    let s = spec(
+        vec![camera("left", 37, 33), camera("right", 29, 45)],
+        PoolHead::GlobalAvg,
+        true,
+        16,
+    );
+    check("shared trunk, global average", &s, 2, 2);
+}
+
+#[test]
+fn wider_trunk_single_camera() {
+    let s = spec(
+        vec![camera("image", 58, 58)],
+        PoolHead::SpatialSoftmax {
+            num_keypoints: 16,
+            out_dim: 32,
+            temperature: 1.0,
+        },
+        false,
+        32,
+    );
+    check("width 32, 58x58", &s, 2, 3);
+}
