@@ -29,7 +29,6 @@ pub mod config;
 #[cfg(feature = "train")]
 pub mod dataset;
 pub mod diffusion;
-#[cfg(feature = "train")]
 pub mod engine;
 pub mod error;
 pub mod fast;

@@ -102,6 +102,24 @@ pub struct Policy {
     fast: Option<Box<dyn FastModel>>,
     /// How `fast` was built.
     fast_opts: Option<crate::fast::FastOptions>,
+    /// The image encoder's checkpoint tensors (`obs_encoder.*`; they share the candle
+    /// modules' storage), from which `fast_vision` is built.
+    vision_tensors: BTreeMap<String, Tensor>,
+    /// The engine copy of the image encoder ([`crate::fast::vision`]), used at inference with
+    /// the fast path.
+    fast_vision: Option<crate::fast::vision::FastVision>,
+}
+
+/// The image encoder's tensors (`obs_encoder.*`) of a checkpoint's (cheap clones: shared
+/// storage).
+fn vision_tensors<'a>(
+    tensors: impl IntoIterator<Item = (&'a String, &'a Tensor)>,
+) -> BTreeMap<String, Tensor> {
+    tensors
+        .into_iter()
+        .filter(|(k, _)| k.starts_with("obs_encoder."))
+        .map(|(k, t)| (k.clone(), t.clone()))
+        .collect()
 }
 
 /// What stands in for a released candle network.
@@ -199,6 +217,8 @@ impl Policy {
             schedule,
             device,
             fast: None,
+            vision_tensors: BTreeMap::new(),
+            fast_vision: None,
             fast_opts: None,
         })
     }
@@ -225,11 +245,13 @@ impl Policy {
         normalizer: LinearNormalizer,
         device: &Device,
     ) -> Result<Self> {
+        let vision_tensors = vision_tensors(&tensors);
         let weights = StrictWeights::new(tensors.into_iter().collect());
         let mut policy = Self::new(cfg, strict_var_builder(&weights, device), normalizer)?;
         weights
             .finish(&["model.", "obs_encoder."])
             .map_err(Error::config)?;
+        policy.vision_tensors = vision_tensors;
         policy.enable_fast_path(None)?;
         Ok(policy)
     }
@@ -280,10 +302,12 @@ impl Policy {
         let device = Device::Cpu;
         let normalizer = LinearNormalizer::from_tensors("normalizer.", ck.tensors.iter())
             .map_err(|e| Error::checkpoint(path, e.to_string()))?;
+        let vision_tensors = vision_tensors(&ck.tensors);
         let weights = StrictWeights::new(ck.tensors);
         let vb = strict_var_builder(&weights, &device);
         let mut policy = Self::new(ck.config, vb, normalizer)
             .map_err(|e| Error::checkpoint(path, e.to_string()))?;
+        policy.vision_tensors = vision_tensors;
         weights
             .finish(&["model.", "obs_encoder."])
             .map_err(|m| Error::checkpoint(path, m))?;
@@ -303,9 +327,15 @@ impl Policy {
         let opts = opts.unwrap_or_default();
         if !opts.enabled {
             self.fast = None;
+            self.fast_vision = None;
             return Ok(false);
         }
         let opts = opts.with_threads(opts.threads);
+        self.fast_vision = crate::fast::vision::FastVision::new(
+            &self.cfg.obs,
+            &self.vision_tensors,
+            opts.threads,
+        )?;
         self.fast = self.model.fast(&opts)?;
         self.fast_opts = self.fast.as_ref().map(|_| opts);
         Ok(self.fast.is_some())
@@ -320,6 +350,7 @@ impl Policy {
         }
         self.fast = None;
         self.fast_opts = None;
+        self.fast_vision = None;
     }
 
     /// Frees the candle copy of the network and keeps only the fast copy, for a process that
@@ -334,6 +365,12 @@ impl Policy {
         }
         self.model = Box::new(Released);
         Ok(())
+    }
+
+    /// The engine copy of the image encoder that inference uses with the fast path (None
+    /// without cameras, with BatchNorm trunks or without the fast path).
+    pub fn fast_vision(&self) -> Option<&crate::fast::vision::FastVision> {
+        self.fast_vision.as_ref()
     }
 
     /// Whether [`Self::release_reference_network`] was called.
@@ -472,6 +509,18 @@ impl Policy {
                 Some(l) => Ok(l.reshape((b, to, ()))?),
                 None => Err(Error::input("the observation has no low-dim entries")),
             },
+            Some(_) if !train && self.fast_vision.is_some() => {
+                let fv = self
+                    .fast_vision
+                    .as_ref()
+                    .ok_or_else(|| Error::input("no fast vision"))?;
+                let rows = fv.encode(&prep.images, prep.low.as_ref(), b * to)?;
+                Ok(Tensor::from_vec(
+                    rows,
+                    (b, to, self.cfg.obs.feature_dim()),
+                    &self.device,
+                )?)
+            }
             Some(enc) => {
                 let f = enc.encode_preprocessed(&prep.images, prep.low.as_ref(), train)?;
                 Ok(f.reshape((b, to, ()))?)

@@ -6,9 +6,12 @@
 //! `loss.backward()`'s. f32 GEMM paths within 1e-4 relative per tensor (max abs difference
 //! over max(1, max |ref|)); bf16 paths within the bound of [`BF16_TOL`].
 
+mod common;
+
 use std::collections::BTreeMap;
 
-use candle_core::{DType, Device, Tensor, Var};
+use candle_core::{Device, Tensor, Var};
+use common::{rel, values};
 use mtdp::config::PolicyConfig;
 use mtdp::engine::gemm::{Isa, Precision};
 use mtdp::engine::net::Network;
@@ -121,26 +124,6 @@ fn case(cfg: &PolicyConfig, b: usize, seed: u64) -> Case {
         cond: Var::from_tensor(&randn(&mut rng, &[b, to, dc], &dev).unwrap()).unwrap(),
         target: randn(&mut rng, &[b, h, da], &dev).unwrap(),
     }
-}
-
-fn values(t: &Tensor) -> Vec<f32> {
-    t.to_dtype(DType::F32)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap()
-}
-
-/// max |a - b| / max(1, max |b|)
-fn rel(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    let d = a
-        .iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0f32, f32::max);
-    d / b.iter().map(|x| x.abs()).fold(1f32, f32::max)
 }
 
 /// Forward + backward on the engine with `isa`: (prediction, gradients by name, d(cond)).

@@ -6,10 +6,13 @@
 //! GEMM paths within 1e-4 relative per tensor (max abs difference over max(1, max |ref|)),
 //! bf16 paths within [`BF16_TOL`].
 
+mod common;
+
 use std::collections::BTreeMap;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
+use common::{rel, values};
 use mtdp::config::{CameraSpec, LowDimSpec, ObsSpec};
 use mtdp::engine::gemm::{Isa, Precision};
 use mtdp::engine::params::Layout;
@@ -48,26 +51,6 @@ fn spec(cameras: Vec<CameraSpec>, pool: PoolHead, share: bool, width: usize) -> 
             image_norm: Default::default(),
         }),
     }
-}
-
-fn values(t: &Tensor) -> Vec<f32> {
-    t.to_dtype(DType::F32)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap()
-}
-
-/// max |a - b| / max(1, max |b|)
-fn rel(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    let d = a
-        .iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0f32, f32::max);
-    d / b.iter().map(|x| x.abs()).fold(1f32, f32::max)
 }
 
 /// (N, 3, H, W) in [0, 1] -> the trunk's input, channel-last and mapped by `2x - 1`.

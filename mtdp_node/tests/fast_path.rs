@@ -352,3 +352,80 @@ fn every_kernel_isa_matches_candle() {
         );
     }
 }
+
+/// With the fast path, an image policy's trunks run on the engine's kernels
+/// (`mtdp::fast::vision`): the condition rows equal the candle encoder's (center crops, two
+/// cameras of different sizes, one resized, SpatialSoftmax), at batch 1 and 3, with one and
+/// two threads.
+#[test]
+fn image_encoder_on_the_engine_matches_candle() {
+    use mtdp::config::CameraSpec;
+    use mtdp::policy::ObsBatch;
+    use mtdp::vision::{PoolHead, VisionConfig};
+    let dev = Device::Cpu;
+    let mut cfg = mtdp::presets::policy_config("tiny", "mtdp").unwrap();
+    let cam = |name: &str, h: usize, w: usize| CameraSpec {
+        name: name.into(),
+        height: h,
+        width: w,
+        crop: None,
+        resize: None,
+        resize_antialias: true,
+        center_rounding: Default::default(),
+    };
+    let mut front = cam("front", 48, 48);
+    front.crop = Some((42, 42));
+    let mut wrist = cam("wrist", 60, 52);
+    wrist.resize = Some((40, 36));
+    cfg.obs.cameras = vec![front, wrist];
+    cfg.obs.vision = Some(VisionConfig {
+        pool: PoolHead::SpatialSoftmax {
+            num_keypoints: 6,
+            out_dim: 10,
+            temperature: 1.0,
+        },
+        width: 16,
+        ..Default::default()
+    });
+    let fd = cfg.obs.feature_dim();
+    if let ModelConfig::Mtdp(m) = &mut cfg.model {
+        m.dims.cond_dim = fd;
+    }
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(3);
+    for threads in [1, 2] {
+        let mut policy = random_policy(cfg.clone(), 21, threads);
+        for b in [1, 3] {
+            let mut obs = ObsBatch::default();
+            for c in &cfg.obs.cameras {
+                let x = randn(&mut rng, &[b, cfg.n_obs_steps, 3, c.height, c.width], &dev)
+                    .unwrap()
+                    .affine(0.25, 0.5)
+                    .unwrap()
+                    .clamp(0f32, 1f32)
+                    .unwrap();
+                obs.images.insert(c.name.clone(), x);
+            }
+            for l in &cfg.obs.low_dim {
+                let x = randn(&mut rng, &[b, cfg.n_obs_steps, l.dim], &dev).unwrap();
+                obs.low_dim.insert(l.name.clone(), x);
+            }
+            assert!(policy.fast_vision().is_some(), "no engine image encoder");
+            let fast = policy.encode_obs(&obs, false, None).unwrap();
+            policy.disable_fast_path();
+            assert!(policy.fast_vision().is_none());
+            let slow = policy.encode_obs(&obs, false, None).unwrap();
+            assert!(policy
+                .enable_fast_path(Some(fast_opts(threads, WeightPrecision::F32)))
+                .unwrap());
+            assert_eq!(fast.dims(), &[b, cfg.n_obs_steps, fd]);
+            let a = fast.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let s = slow.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let err = max_abs_slice(&a, &s);
+            let scale = s.iter().map(|v| v.abs()).fold(1f32, f32::max);
+            assert!(
+                err / scale <= 1e-4,
+                "batch {b}, {threads} threads: condition rows differ by {err}"
+            );
+        }
+    }
+}

@@ -70,4 +70,4 @@ checkpoint_every_epochs: 1
 val_every_epochs: 1
 log_every_steps: 10
 engine: fast
-precision: bf16
+precision: auto

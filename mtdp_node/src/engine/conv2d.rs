@@ -23,6 +23,8 @@ pub struct Conv2d {
     k: usize,
     stride: usize,
     pad: usize,
+    /// The weights never change ([`Self::freeze`]): a tape's repacked copy is reused.
+    frozen: bool,
 }
 
 /// What the forward keeps for the backward: the im2col matrix, the repacked weights and the
@@ -78,7 +80,15 @@ impl Conv2d {
             k,
             stride,
             pad,
+            frozen: false,
         })
+    }
+
+    /// Declares the weights fixed (inference): each tape repacks them once, on its first
+    /// forward, instead of on every forward. A tape must then only ever see one parameter
+    /// buffer.
+    pub fn freeze(&mut self) {
+        self.frozen = true;
     }
 
     /// Output size for an `h x w` input.
@@ -212,7 +222,9 @@ impl Conv2d {
         let (rows, cw, co) = (n * ho * wo, self.col_width(), self.c_out);
         (tape.n, tape.h, tape.wd) = (n, h, w);
         self.im2col(x, n, h, w, &mut tape.col);
-        self.repack(p, &mut tape.w);
+        if !(self.frozen && tape.w.len() == co * cw) {
+            self.repack(p, &mut tape.w);
+        }
         gemm(
             isa,
             Trans::N,

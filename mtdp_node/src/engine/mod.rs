@@ -1,5 +1,7 @@
 //! The fast training engine: forward and hand-written backward passes of the networks over
-//! batched GEMM kernels ([`gemm`]), on one flat `f32` parameter buffer ([`params`]).
+//! batched GEMM kernels ([`gemm`]), on one flat `f32` parameter buffer ([`params`]). Its image
+//! encoder ([`resnet`]) also serves inference ([`crate::fast::vision`]), so the module is part
+//! of the lean build too (the optimizer, [`optim`], comes with the `train` feature).
 //!
 //! The networks are built from a checkpoint's config and tensors by name; the candle modules
 //! of [`crate::model`] stay the reference the engine is tested against (forward and
@@ -18,4 +20,5 @@ pub mod resnet;
 pub mod transformer;
 pub mod unet;
 
+#[cfg(feature = "train")]
 pub mod optim;

@@ -18,6 +18,7 @@ use super::group_norm::{GroupNorm, GroupNormTape};
 use super::ops::Dense;
 use super::params::Layout;
 use crate::config::ObsSpec;
+use crate::vision::spatial_softmax::pos_grid_values;
 use crate::vision::{PoolHead, VisionConfig, VisionNorm};
 use crate::{Error, Result};
 
@@ -116,6 +117,14 @@ impl Block {
 
     fn out_size(&self, h: usize, w: usize) -> (usize, usize) {
         self.conv1.out_size(h, w)
+    }
+
+    fn freeze(&mut self) {
+        self.conv1.freeze();
+        self.conv2.freeze();
+        if let Some((c, _)) = &mut self.down {
+            c.freeze();
+        }
     }
 
     /// `x` (n, h, w, c_in) -> `t.out` (n, ho, wo, c_out); `z` is scratch.
@@ -355,6 +364,12 @@ impl TrunkNet {
         self.feature_dim
     }
 
+    /// Declares the weights fixed (inference; see [`Conv2d::freeze`]).
+    pub fn freeze(&mut self) {
+        self.stem.freeze();
+        self.blocks.iter_mut().for_each(Block::freeze);
+    }
+
     /// Channels of the last feature map.
     fn trunk_channels(&self) -> usize {
         8 * self.width
@@ -426,7 +441,7 @@ impl TrunkNet {
                 let ht = &mut t.head;
                 ht.attn.resize(n * hw * k, 0.0);
                 nets.forward(isa, p, fmap, n * hw, &mut ht.attn);
-                let grid = pos_grid(hh, ww);
+                let grid = pos_grid_values(hh, ww);
                 ht.kp.resize(n * 2 * k, 0.0);
                 for bi in 0..n {
                     let a = &mut ht.attn[bi * hw * k..(bi + 1) * hw * k];
@@ -516,7 +531,7 @@ impl TrunkNet {
                 relu_backward(&mut dz, &head.out);
                 let mut dkp = vec![0f32; n * 2 * k];
                 out.backward(isa, p, &head.kp, &dz, n, Some(&mut dkp), false, g);
-                let grid = pos_grid(hh, ww);
+                let grid = pos_grid_values(hh, ww);
                 // d(logits) (n, hw, K)
                 let mut dl = vec![0f32; n * hw * k];
                 for bi in 0..n {
@@ -581,26 +596,6 @@ impl TrunkNet {
     }
 }
 
-/// The `[x, y]` positions of an `h x w` map in row-major order (`linspace(-1, 1, n)`; a
-/// size-1 axis sits at -1), as [`crate::vision::spatial_softmax::pos_grid`].
-fn pos_grid(h: usize, w: usize) -> Vec<f32> {
-    let lin = |n: usize, i: usize| -> f32 {
-        if n <= 1 {
-            -1.0
-        } else {
-            (-1.0 + 2.0 * i as f64 / (n - 1) as f64) as f32
-        }
-    };
-    let mut g = Vec::with_capacity(2 * h * w);
-    for i in 0..h {
-        for j in 0..w {
-            g.push(lin(w, j));
-            g.push(lin(h, i));
-        }
-    }
-    g
-}
-
 /// The observation encoder's image side: one trunk per camera (or one shared), writing each
 /// camera's features into the condition rows beside the low-dim vector, as
 /// [`crate::vision::ObsEncoder`] lays them out.
@@ -657,6 +652,12 @@ impl VisionNet {
     /// Width of a condition row (cameras x camera features + low-dim).
     pub fn feature_dim(&self) -> usize {
         self.cameras * self.camera_dim + self.low_dim
+    }
+
+    /// Declares the weights fixed (inference): every tape packs the convolutions' weights
+    /// once, so a tape must only ever see one parameter buffer.
+    pub fn freeze(&mut self) {
+        self.nets.iter_mut().for_each(TrunkNet::freeze);
     }
 
     fn net(&self, cam: usize) -> &TrunkNet {

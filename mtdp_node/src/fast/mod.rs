@@ -18,6 +18,7 @@ pub use packed::Isa as KernelIsa;
 pub mod pool;
 pub mod transformer;
 pub mod unet;
+pub mod vision;
 
 use serde::{Deserialize, Serialize};
 

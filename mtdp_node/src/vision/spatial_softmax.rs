@@ -111,6 +111,12 @@ impl SpatialSoftmax {
 
 /// The (h*w, 2) grid of `[x, y]` positions in row-major order of the map.
 pub fn pos_grid(h: usize, w: usize, dtype: DType, device: &Device) -> Result<Tensor> {
+    Ok(Tensor::from_vec(pos_grid_values(h, w), (h * w, 2), device)?.to_dtype(dtype)?)
+}
+
+/// [`pos_grid`]'s values, `[x, y]` per position: `linspace(-1, 1, n)` per axis, a size-1
+/// axis at -1.
+pub fn pos_grid_values(h: usize, w: usize) -> Vec<f32> {
     let lin = |n: usize, i: usize| -> f32 {
         if n <= 1 {
             -1.0
@@ -125,7 +131,7 @@ pub fn pos_grid(h: usize, w: usize, dtype: DType, device: &Device) -> Result<Ten
             data.push(lin(h, i));
         }
     }
-    Ok(Tensor::from_vec(data, (h * w, 2), device)?.to_dtype(dtype)?)
+    data
 }
 
 /// SpatialSoftmax then `Linear(2K, out_dim)` and ReLU (LeRobot's head).

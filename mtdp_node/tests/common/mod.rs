@@ -168,3 +168,19 @@ pub fn assert_import_refused(
     assert!(!output.exists(), "{} was written", output.display());
     err
 }
+
+/// A tensor's values as f32, flattened.
+pub fn values(t: &Tensor) -> Vec<f32> {
+    t.to_dtype(candle_core::DType::F32)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap()
+}
+
+/// max |a - b| / max(1, max |b|): the per-tensor relative error the engine tests bound.
+pub fn rel(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    max_abs_slice(a, b) / b.iter().map(|x| x.abs()).fold(1f32, f32::max)
+}
