@@ -1,4 +1,5 @@
-# Table III (the Modulated Attention ablation): config/train/pusht_lowdim_mtdp.yaml with the variant dit_cross_attention; the same data, size, seed and budget (14,167 steps of batch 64).
+# Table III (the Modulated Attention ablation): config/train/pusht_lowdim_mtdp.yaml with the
+# variant dit_cross_attention; the same data, size, seed and budget (14,167 steps of batch 64).
 # diffusion_policy's lowdim PushT task (9 keypoints x 2 + agent_pos = 20 values; action 2;
 # horizon 16, To 2, Ta 8) with the mtdp network, sized for CPU training (4 layers, n_emb 128;
 # the paper uses 8 layers, n_emb 256; batch 64 and no dropout for more updates per CPU hour). Data: python -m sim_bridge_py collect --task pusht
@@ -55,6 +56,9 @@ ema:
   max_value: 0.9999
 batch_size: 64
 num_epochs: 100
+# the budget of the shipped m_self_attention run: the cosine schedule spans 100 epochs, training
+# stops at step 14,167 (37.6 epochs)
+max_steps: 14167
 checkpoint_every_epochs: 5
 val_every_epochs: 1
 log_every_steps: 10

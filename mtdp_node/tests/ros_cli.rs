@@ -207,3 +207,61 @@ fn ros_cli_help_lists_every_parameter() {
         assert!(text.contains(p.doc), "--help does not explain `{}`", p.name);
     }
 }
+
+/// What an operator sees on stderr at start: the checkpoint with its family and variant, the
+/// chunk topic and each lifecycle transition of `autostart` (none of them dropped by the rate
+/// limit of the per-message logs).
+#[test]
+fn ros_cli_start_is_logged() {
+    use std::io::{BufRead, BufReader};
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_mtdp_node"))
+        .args([
+            "--ros-args",
+            "--params-file",
+            "config/pusht_lowdim_mtdp.yaml",
+        ])
+        .current_dir(&root)
+        .env("ROS_DOMAIN_ID", "232")
+        .env("ROS_LOCALHOST_ONLY", "1")
+        .env_remove("MTDP_LOG")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("spawn mtdp_node");
+    let stderr = child.stderr.take().expect("stderr");
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    let want = [
+        "checkpoint checkpoints/pusht_lowdim_mtdp.safetensors: mtdp m_self_attention (pusht_lowdim)",
+        "/mtdp_node started: chunks on /mtdp_node/action_chunk",
+        "lifecycle: unconfigured -> inactive",
+        "lifecycle: inactive -> active",
+    ];
+    let mut seen = Vec::new();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    while !want
+        .iter()
+        .all(|w| seen.iter().any(|l: &String| l.contains(w)))
+    {
+        let left = deadline.saturating_duration_since(std::time::Instant::now());
+        match rx.recv_timeout(left) {
+            Ok(l) => seen.push(l),
+            Err(_) => break,
+        }
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    for w in want {
+        assert!(
+            seen.iter().any(|l| l.contains(w)),
+            "no stderr line with `{w}` in {seen:#?}"
+        );
+    }
+}

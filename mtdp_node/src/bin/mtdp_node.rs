@@ -57,7 +57,9 @@ fn main() -> ExitCode {
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_env("MTDP_LOG").unwrap_or_else(|_| {
                 tracing_subscriber::EnvFilter::new(
-                    "info,rustdds=error,ros2_client=error,cdr_encoding=error",
+                    // the node's own log lines come through ros2_client's rosout
+                    "info,rustdds=error,ros2_client=error,ros2_client::rosout=info,\
+                     cdr_encoding=error",
                 )
             }),
         )
@@ -110,6 +112,20 @@ fn main() -> ExitCode {
         Err(e) => return config_error(format!("checkpoint {}: {e}", params.checkpoint.display())),
     };
     let cfg = policy.config().clone();
+    tracing::info!(
+        "checkpoint {}: {}{} ({}), {} cameras + {} proprio values, horizon {}, {} obs steps",
+        params.checkpoint.display(),
+        cfg.model.family(),
+        cfg.model
+            .variant()
+            .map(|v| format!(" {v}"))
+            .unwrap_or_default(),
+        cfg.task,
+        cfg.obs.cameras.len(),
+        cfg.obs.low_dim_total(),
+        cfg.horizon,
+        cfg.n_obs_steps,
+    );
     let sampler = match params.resolve(&cfg) {
         Ok(s) => s,
         Err(e) => return config_error(e),

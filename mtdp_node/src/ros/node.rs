@@ -168,6 +168,12 @@ impl RateLimitedLog {
         self.emit(level, msg)
     }
 
+    /// Logs an event of the node's own (its start, a lifecycle transition) every time: these
+    /// are not the floods from outside that the rate limit is for.
+    pub fn event(&self, level: LogLevel, msg: &str) {
+        self.emit(level, msg)
+    }
+
     fn emit(&self, level: LogLevel, msg: &str) {
         // rosout_raw publishes on /rosout and also logs through tracing (stderr)
         let stamp = ros2_client::builtin_interfaces::Time::now();
@@ -235,6 +241,21 @@ struct Managed {
 }
 
 impl Managed {
+    /// `autostart`: configure, then activate.
+    fn autostart(&self) -> anyhow::Result<()> {
+        for id in [
+            Transition::TRANSITION_CONFIGURE,
+            Transition::TRANSITION_ACTIVATE,
+        ] {
+            let t = Transition {
+                id,
+                label: String::new(),
+            };
+            self.change(&t).map_err(|e| anyhow!("autostart: {e}"))?;
+        }
+        Ok(())
+    }
+
     /// Runs transition `req` (by id, or by label when the id is 0); returns the new state.
     fn change(&self, req: &Transition) -> Result<Primary, String> {
         let mut state = self.state.lock();
@@ -283,12 +304,11 @@ impl Managed {
             tracing::warn!("transition_event: {e:?}");
         }
         match &result {
-            Ok(()) => self.log.log(
+            Ok(()) => self.log.event(
                 LogLevel::Info,
-                "lifecycle",
                 &format!("lifecycle: {} -> {}", from.msg().label, end.msg().label),
             ),
-            Err(e) => self.log.log(LogLevel::Error, "lifecycle", e),
+            Err(e) => self.log.event(LogLevel::Error, e),
         }
         result.map(|()| end)
     }
@@ -476,30 +496,10 @@ pub fn start(
         ),
         live,
     );
-    let declared = params.declared();
-    let gate = Arc::new(ParamGate {
-        shared: shared.clone(),
-        bounds: layout.bounds,
-        current: Mutex::new(
-            declared
-                .iter()
-                .map(|(k, v)| (k.to_string(), v.clone()))
-                .collect(),
-        ),
-    });
-    let (g1, g2) = (gate.clone(), gate);
-    let mut opts = NodeOptions::new()
-        .enable_rosout(true)
-        .start_parameter_services(true)
-        .parameter_validator(Box::new(move |n, v| g1.validate(n, v)))
-        .parameter_set_action(Box::new(move |n, v| g2.apply(n, v)));
-    for (k, v) in declared {
-        opts = opts.declare_parameter(k, v);
-    }
     let node_name =
         NodeName::new(&ns, &name).map_err(|e| anyhow!("node name `{ns}/{name}`: {e:?}"))?;
     let mut node = ctx
-        .new_node(node_name, opts)
+        .new_node(node_name, node_options(params, layout, &shared))
         .context("cannot create the node")?;
     let fqn = node.fully_qualified_name();
     let topic = |t: &str| ros.remap(&resolve_name(t, &ns, &name), &ns, &name);
@@ -516,19 +516,7 @@ pub fn start(
         NodeClock::system()
     });
     if params.use_sim_time {
-        // rclcpp's ClockQoS: best effort (matches reliable and best-effort publishers), last 1
-        let c = clock.clone();
-        let q = TopicQos {
-            reliability: Reliability::BestEffort,
-            depth: 1,
-        };
-        spawn_subscription::<Clock, _>(
-            &mut node,
-            &topic("/clock"),
-            q,
-            move |m| c.set(Time::as_nanos(&m.clock)),
-            |why| tracing::warn!("/clock: {why}"),
-        )?;
+        subscribe_clock(&mut node, &topic("/clock"), &clock)?;
     }
     let intake = Intake {
         shared: shared.clone(),
@@ -543,46 +531,11 @@ pub fn start(
         )?);
     }
 
-    // chunk publisher
     let action_topic = topic(&params.action_topic);
-    let an =
-        Name::parse(&action_topic).map_err(|e| anyhow!("action_topic `{action_topic}`: {e:?}"))?;
-    let at = node.create_topic(&an, type_name::<JointTrajectory>(), &qos(params.action_qos))?;
-    let action_pub = node.create_publisher::<JointTrajectory>(&at, Some(qos(params.action_qos)))?;
-
-    // diagnostics publisher
-    let diag_topic = topic("/diagnostics");
-    let dn = Name::parse(&diag_topic).map_err(|e| anyhow!("`{diag_topic}`: {e:?}"))?;
-    let dq = qos(TopicQos {
-        reliability: Reliability::Reliable,
-        depth: 10,
-    });
-    let dt = node.create_topic(&dn, type_name::<DiagnosticArray>(), &dq)?;
-    let diag_pub = node.create_publisher::<DiagnosticArray>(&dt, Some(dq))?;
-
-    // reset service
-    {
-        let (sh, lg) = (shared.clone(), log.clone());
-        serve::<TriggerRequest, TriggerResponse, _>(
-            &mut node,
-            &topic("~/reset"),
-            ("std_srvs", "Trigger"),
-            &params.reset_service_mapping.mappings(),
-            move |_| {
-                sh.buffer.lock().reset();
-                sh.wake.notify_all();
-                lg.log(
-                    LogLevel::Info,
-                    "reset",
-                    "reset: observation history cleared",
-                );
-                TriggerResponse {
-                    success: true,
-                    message: "observation history cleared".into(),
-                }
-            },
-        )?;
-    }
+    let action_pub = publisher::<JointTrajectory>(&mut node, &action_topic, params.action_qos)?;
+    let diag_pub = publisher::<DiagnosticArray>(&mut node, &topic("/diagnostics"), RELIABLE_10)?;
+    let maps = params.reset_service_mapping.mappings();
+    serve_reset(&mut node, &topic("~/reset"), &maps, &shared, &log)?;
 
     spawn_worker(
         &shared,
@@ -610,108 +563,28 @@ pub fn start(
         diag_pub,
     )?;
 
-    // lifecycle: ~/change_state, ~/get_state, ~/get_available_states,
-    // ~/get_available_transitions, ~/get_transition_graph, ~/transition_event
-    let managed = {
-        let et = topic("~/transition_event");
-        let en = Name::parse(&et).map_err(|e| anyhow!("`{et}`: {e:?}"))?;
-        let eq = qos(TopicQos {
-            reliability: Reliability::Reliable,
-            depth: 10,
-        });
-        let t = node.create_topic(&en, type_name::<TransitionEvent>(), &eq)?;
-        Arc::new(Managed {
-            state: Mutex::new(Primary::Unconfigured),
-            shared: shared.clone(),
-            clock: clock.clone(),
-            loader: Mutex::new(loader),
-            events: node.create_publisher::<TransitionEvent>(&t, Some(eq))?,
-            log: log.clone(),
-        })
-    };
-    let maps = params.reset_service_mapping.mappings();
-    {
-        let m = managed.clone();
-        serve::<ChangeStateRequest, ChangeStateResponse, _>(
-            &mut node,
-            &topic("~/change_state"),
-            ("lifecycle_msgs", "ChangeState"),
-            &maps,
-            move |r| ChangeStateResponse {
-                success: m.change(&r.transition).is_ok(),
-            },
-        )?;
-        let m = managed.clone();
-        serve::<EmptyRequest, GetStateResponse, _>(
-            &mut node,
-            &topic("~/get_state"),
-            ("lifecycle_msgs", "GetState"),
-            &maps,
-            move |_| GetStateResponse {
-                current_state: m.state.lock().msg(),
-            },
-        )?;
-        serve::<EmptyRequest, GetAvailableStatesResponse, _>(
-            &mut node,
-            &topic("~/get_available_states"),
-            ("lifecycle_msgs", "GetAvailableStates"),
-            &maps,
-            |_| GetAvailableStatesResponse {
-                available_states: Primary::all_states(),
-            },
-        )?;
-        let m = managed.clone();
-        serve::<EmptyRequest, GetAvailableTransitionsResponse, _>(
-            &mut node,
-            &topic("~/get_available_transitions"),
-            ("lifecycle_msgs", "GetAvailableTransitions"),
-            &maps,
-            move |_| GetAvailableTransitionsResponse {
-                available_transitions: lifecycle::available(*m.state.lock()),
-            },
-        )?;
-        serve::<EmptyRequest, GetAvailableTransitionsResponse, _>(
-            &mut node,
-            &topic("~/get_transition_graph"),
-            ("lifecycle_msgs", "GetAvailableTransitions"),
-            &maps,
-            |_| GetAvailableTransitionsResponse {
-                available_transitions: lifecycle::graph(),
-            },
-        )?;
-    }
+    let managed = Arc::new(Managed {
+        state: Mutex::new(Primary::Unconfigured),
+        shared: shared.clone(),
+        clock: clock.clone(),
+        loader: Mutex::new(loader),
+        events: publisher(&mut node, &topic("~/transition_event"), RELIABLE_10)?,
+        log: log.clone(),
+    });
+    serve_lifecycle(&mut node, &topic, &maps, &managed)?;
 
     // the parameter services in rmw_cyclonedds' layout too (ros2-client serves rmw_fastrtps')
     let cell: super::param_services::NodeCell = Arc::default();
     if maps.contains(&ros2_client::ServiceMapping::Cyclone) {
         super::param_services::serve(&mut node, &fqn, &cell)?;
     }
-
-    // spinner (parameter services, discovery)
-    let spinner = node.spinner().context("cannot start the spinner")?;
-    std::thread::Builder::new()
-        .name("spinner".into())
-        .spawn(move || {
-            if let Err(e) = block_on(spinner.spin()) {
-                tracing::error!("spinner stopped: {e:?}");
-            }
-        })?;
-    log.log(
+    spawn_spinner(&mut node)?;
+    log.event(
         LogLevel::Info,
-        "start",
         &format!("{fqn} started: chunks on {action_topic}"),
     );
     if params.autostart {
-        for id in [
-            Transition::TRANSITION_CONFIGURE,
-            Transition::TRANSITION_ACTIVATE,
-        ] {
-            let t = Transition {
-                id,
-                label: String::new(),
-            };
-            managed.change(&t).map_err(|e| anyhow!("autostart: {e}"))?;
-        }
+        managed.autostart()?;
     }
     let node = Arc::new(Mutex::new(node));
     let _ = cell.set(node.clone());
@@ -722,6 +595,173 @@ pub fn start(
         managed,
         node,
     })
+}
+
+/// Reliable, depth 10: `/diagnostics` and `~/transition_event`.
+const RELIABLE_10: TopicQos = TopicQos {
+    reliability: Reliability::Reliable,
+    depth: 10,
+};
+
+/// The node's options: `/rosout`, the parameter services, and every parameter of `params`
+/// declared with its starting value; a set request goes through a [`ParamGate`] (checked
+/// against what the checkpoint allows, then applied to `shared`'s live values).
+fn node_options(params: &NodeParams, layout: &ObsLayout, shared: &Arc<Shared>) -> NodeOptions {
+    let declared = params.declared();
+    let gate = Arc::new(ParamGate {
+        shared: shared.clone(),
+        bounds: layout.bounds,
+        current: Mutex::new(
+            declared
+                .iter()
+                .map(|(k, v)| (k.to_string(), v.clone()))
+                .collect(),
+        ),
+    });
+    let (g1, g2) = (gate.clone(), gate);
+    let mut opts = NodeOptions::new()
+        .enable_rosout(true)
+        .start_parameter_services(true)
+        .parameter_validator(Box::new(move |n, v| g1.validate(n, v)))
+        .parameter_set_action(Box::new(move |n, v| g2.apply(n, v)));
+    for (k, v) in declared {
+        opts = opts.declare_parameter(k, v);
+    }
+    opts
+}
+
+/// A publisher of `T` on `name` with `q`.
+fn publisher<T: RosType + serde::Serialize>(
+    node: &mut Node,
+    name: &str,
+    q: TopicQos,
+) -> anyhow::Result<ros2_client::Publisher<T>> {
+    let n = Name::parse(name).map_err(|e| anyhow!("topic `{name}`: {e:?}"))?;
+    let t = node
+        .create_topic(&n, type_name::<T>(), &qos(q))
+        .with_context(|| format!("topic `{name}`"))?;
+    node.create_publisher::<T>(&t, Some(qos(q)))
+        .with_context(|| format!("publisher on `{name}`"))
+}
+
+/// Sim time: `/clock` sets `clock`.
+fn subscribe_clock(node: &mut Node, name: &str, clock: &Arc<NodeClock>) -> anyhow::Result<()> {
+    // rclcpp's ClockQoS: best effort (matches reliable and best-effort publishers), last 1
+    let c = clock.clone();
+    let q = TopicQos {
+        reliability: Reliability::BestEffort,
+        depth: 1,
+    };
+    spawn_subscription::<Clock, _>(
+        node,
+        name,
+        q,
+        move |m| c.set(Time::as_nanos(&m.clock)),
+        |why| tracing::warn!("/clock: {why}"),
+    )
+}
+
+/// `~/reset` (std_srvs/Trigger): clears the observation history, so the next chunk waits for a
+/// full window of new observations (a new episode).
+fn serve_reset(
+    node: &mut Node,
+    name: &str,
+    maps: &[ros2_client::ServiceMapping],
+    shared: &Arc<Shared>,
+    log: &RateLimitedLog,
+) -> anyhow::Result<()> {
+    let (sh, lg) = (shared.clone(), log.clone());
+    serve::<TriggerRequest, TriggerResponse, _>(
+        node,
+        name,
+        ("std_srvs", "Trigger"),
+        maps,
+        move |_| {
+            sh.buffer.lock().reset();
+            sh.wake.notify_all();
+            lg.log(
+                LogLevel::Info,
+                "reset",
+                "reset: observation history cleared",
+            );
+            TriggerResponse {
+                success: true,
+                message: "observation history cleared".into(),
+            }
+        },
+    )
+}
+
+/// The lifecycle services of a managed node: `~/change_state`, `~/get_state`,
+/// `~/get_available_states`, `~/get_available_transitions`, `~/get_transition_graph`
+/// (`~/transition_event` is `managed`'s publisher).
+fn serve_lifecycle(
+    node: &mut Node,
+    topic: &dyn Fn(&str) -> String,
+    maps: &[ros2_client::ServiceMapping],
+    managed: &Arc<Managed>,
+) -> anyhow::Result<()> {
+    let m = managed.clone();
+    serve::<ChangeStateRequest, ChangeStateResponse, _>(
+        node,
+        &topic("~/change_state"),
+        ("lifecycle_msgs", "ChangeState"),
+        maps,
+        move |r| ChangeStateResponse {
+            success: m.change(&r.transition).is_ok(),
+        },
+    )?;
+    let m = managed.clone();
+    serve::<EmptyRequest, GetStateResponse, _>(
+        node,
+        &topic("~/get_state"),
+        ("lifecycle_msgs", "GetState"),
+        maps,
+        move |_| GetStateResponse {
+            current_state: m.state.lock().msg(),
+        },
+    )?;
+    serve::<EmptyRequest, GetAvailableStatesResponse, _>(
+        node,
+        &topic("~/get_available_states"),
+        ("lifecycle_msgs", "GetAvailableStates"),
+        maps,
+        |_| GetAvailableStatesResponse {
+            available_states: Primary::all_states(),
+        },
+    )?;
+    let m = managed.clone();
+    serve::<EmptyRequest, GetAvailableTransitionsResponse, _>(
+        node,
+        &topic("~/get_available_transitions"),
+        ("lifecycle_msgs", "GetAvailableTransitions"),
+        maps,
+        move |_| GetAvailableTransitionsResponse {
+            available_transitions: lifecycle::available(*m.state.lock()),
+        },
+    )?;
+    serve::<EmptyRequest, GetAvailableTransitionsResponse, _>(
+        node,
+        &topic("~/get_transition_graph"),
+        ("lifecycle_msgs", "GetAvailableTransitions"),
+        maps,
+        |_| GetAvailableTransitionsResponse {
+            available_transitions: lifecycle::graph(),
+        },
+    )
+}
+
+/// The spinner thread (parameter services, discovery).
+fn spawn_spinner(node: &mut Node) -> anyhow::Result<()> {
+    let spinner = node.spinner().context("cannot start the spinner")?;
+    std::thread::Builder::new()
+        .name("spinner".into())
+        .spawn(move || {
+            if let Err(e) = block_on(spinner.spin()) {
+                tracing::error!("spinner stopped: {e:?}");
+            }
+        })?;
+    Ok(())
 }
 
 /// One subscription per camera (in the checkpoint's camera order); returns their topics.

@@ -37,6 +37,7 @@ use super::optim::AdamW;
 use super::plot::loss_curve;
 use super::TrainConfig;
 use crate::dataset::sequence::{Batch, EpochPlan, SequenceConfig, SequenceDataset};
+use crate::dataset::LoadedDataset;
 use crate::normalizer::{Affine, LinearNormalizer};
 use crate::policy::{ObsBatch, Policy};
 use crate::{Error, Result};
@@ -607,30 +608,79 @@ impl Run<'_> {
         &mut self,
         val: &SequenceDataset,
         epoch: u64,
-        log: &mut CsvLog,
-        val_pts: &mut Series,
-        t0: Instant,
+        prog: &mut Progress,
     ) -> Result<()> {
         let Some(v) = self.validate(val)? else {
             return Ok(());
         };
-        val_pts.push((self.step, v));
-        log.row(&[
-            self.step.to_string(),
-            epoch.to_string(),
-            String::new(),
-            String::new(),
-            String::new(),
-            String::new(),
-            format!("{v:.6}"),
-            String::new(),
-            format!("{:.1}", t0.elapsed().as_secs_f64()),
-        ]);
+        prog.val(self.step, epoch, v);
         if self.best_val.map(|b| v < b).unwrap_or(true) {
             self.best_val = Some(v);
             self.save_policy("best.safetensors", &[("train.val_loss", v.to_string())])?;
         }
         Ok(())
+    }
+
+    /// The end of an epoch: validation every `val_every_epochs` (and after the last), an
+    /// `epoch_NNNN` checkpoint every `checkpoint_every_epochs`, `latest` and the resumable
+    /// state always.
+    fn end_epoch(&mut self, val: &SequenceDataset, prog: &mut Progress) -> Result<()> {
+        let cfg = self.cfg;
+        self.epoch += 1;
+        self.batch_in_epoch = 0;
+        let e = self.epoch;
+        if e.is_multiple_of(cfg.val_every_epochs) || e == cfg.num_epochs {
+            self.validate_and_log(val, e - 1, prog)?;
+        }
+        if e.is_multiple_of(cfg.checkpoint_every_epochs) {
+            self.save_policy(&format!("epoch_{e:04}.safetensors"), &[])?;
+        }
+        self.save_policy("latest.safetensors", &[])?;
+        self.save_state()?;
+        prog.curve(&self.out);
+        Ok(())
+    }
+
+    /// The run of `cfg` in `out`: its data, the policy initialised from `cfg.seed` with the
+    /// normalizer fitted on the training windows, the engine; with `opts.resume` the saved
+    /// state (weights, optimizer, position) loaded over it.
+    fn open<'a>(
+        cfg: &'a TrainConfig,
+        opts: &TrainOptions,
+        out: &Path,
+    ) -> Result<(Run<'a>, LoadedDataset)> {
+        let dev = Device::Cpu;
+        let seq = SequenceConfig::for_policy(&cfg.policy);
+        let data = cfg.dataset.load(&cfg.policy.obs, &seq)?;
+        if data.train.is_empty() {
+            return Err(Error::dataset(
+                &cfg.dataset.path,
+                "no training windows (too few or too short episodes?)",
+            ));
+        }
+        let normalizer = fit_normalizer(cfg, &data.train, &dev)?;
+        let (policy, varmap) =
+            Policy::init_trainable(cfg.policy.clone(), normalizer, cfg.seed, &dev)?;
+        let vars = named_vars(&varmap)?;
+        let workers = planned_workers(cfg, opts);
+        let (engine, engine_meta) = build_engine(cfg, &policy, &vars, workers)?;
+        let mut run = Run {
+            cfg,
+            out: out.to_path_buf(),
+            policy,
+            vars,
+            engine,
+            engine_meta,
+            step: 0,
+            epoch: 0,
+            batch_in_epoch: 0,
+            best_val: None,
+            workers,
+        };
+        if opts.resume {
+            run.load_state()?;
+        }
+        Ok((run, data))
     }
 }
 
@@ -713,48 +763,14 @@ pub fn planned_workers(cfg: &TrainConfig, opts: &TrainOptions) -> usize {
 pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     let cfg = with_overrides(cfg, opts)?;
     let out = prepare_run_folder(&cfg, opts.resume)?;
-
-    let dev = Device::Cpu;
-    let seq = SequenceConfig::for_policy(&cfg.policy);
-    let data = cfg.dataset.load(&cfg.policy.obs, &seq)?;
-    if data.train.is_empty() {
-        return Err(Error::dataset(
-            &cfg.dataset.path,
-            "no training windows (too few or too short episodes?)",
-        ));
-    }
-    let normalizer = fit_normalizer(&cfg, &data.train, &dev)?;
-    let (policy, varmap) = Policy::init_trainable(cfg.policy.clone(), normalizer, cfg.seed, &dev)?;
-    let vars = named_vars(&varmap)?;
-    let workers = planned_workers(&cfg, opts);
-    let (engine, engine_meta) = build_engine(&cfg, &policy, &vars, workers)?;
-    let mut run = Run {
-        cfg: &cfg,
-        out: out.clone(),
-        policy,
-        vars,
-        engine,
-        engine_meta,
-        step: 0,
-        epoch: 0,
-        batch_in_epoch: 0,
-        best_val: None,
-        workers,
-    };
-    if opts.resume {
-        run.load_state()?;
-    }
-    let (mut log, mut train_pts, mut val_pts) =
-        CsvLog::open(&out.join("train_log.csv"), opts.resume.then_some(run.step))?;
+    let (mut run, data) = Run::open(&cfg, opts, &out)?;
+    let mut prog = Progress::open(&out, opts.resume.then_some(run.step))?;
 
     let bs = cfg.batch_size;
     let per_epoch = EpochPlan::new(data.train.len(), bs, None, false).n_batches() as u64;
     let total_steps = per_epoch * cfg.num_epochs;
     let max_steps = cfg.max_steps.unwrap_or(u64::MAX).min(total_steps);
     let bar = progress_bar(max_steps, opts.progress, run.step);
-    let t0 = Instant::now();
-    let (mut first_loss, mut last_loss) = (f64::NAN, f64::NAN);
-    let mut samples_done = 0usize;
     let mut stopped = false;
     let stop_requested = || {
         opts.stop
@@ -777,79 +793,123 @@ pub fn train(cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainSummary> {
                 cfg.lr_warmup_steps,
                 total_steps,
             );
-            let StepOut {
-                loss: loss_v,
-                samples,
-                gnorm,
-                decay,
-                t_fwd,
-                t_bwd,
-                t_opt,
-            } = run.train_step(&data.train, plan.batch(run.batch_in_epoch), lr)?;
+            let s = run.train_step(&data.train, plan.batch(run.batch_in_epoch), lr)?;
             if opts.profile {
-                eprintln!("{}", profile_line(&run, samples, (t_fwd, t_bwd, t_opt)));
+                eprintln!(
+                    "{}",
+                    profile_line(&run, s.samples, (s.t_fwd, s.t_bwd, s.t_opt))
+                );
             }
             run.step += 1;
             run.batch_in_epoch += 1;
-            samples_done += samples;
-            if first_loss.is_nan() {
-                first_loss = loss_v;
-            }
-            last_loss = loss_v;
-            let sps = samples_done as f64 / t0.elapsed().as_secs_f64().max(1e-9);
-            if run.step.is_multiple_of(cfg.log_every_steps) || run.step == 1 {
-                train_pts.push((run.step, loss_v));
-                log.row(&[
-                    run.step.to_string(),
-                    run.epoch.to_string(),
-                    format!("{loss_v:.6}"),
-                    format!("{lr:.6e}"),
-                    format!("{gnorm:.4}"),
-                    format!("{decay:.6}"),
-                    String::new(),
-                    format!("{sps:.1}"),
-                    format!("{:.1}", t0.elapsed().as_secs_f64()),
-                ]);
-            }
+            let sps = prog.step(&run, &s, lr);
             bar.set_message(format!(
-                "epoch {} loss {loss_v:.4} lr {lr:.2e} {sps:.0} samples/s",
-                run.epoch
+                "epoch {} loss {:.4} lr {lr:.2e} {sps:.0} samples/s",
+                run.epoch, s.loss
             ));
             bar.set_position(run.step);
         }
-        run.epoch += 1;
-        run.batch_in_epoch = 0;
-        let e = run.epoch;
-        if e.is_multiple_of(cfg.val_every_epochs) || e == cfg.num_epochs {
-            run.validate_and_log(&data.val, e - 1, &mut log, &mut val_pts, t0)?;
-        }
-        if e.is_multiple_of(cfg.checkpoint_every_epochs) {
-            run.save_policy(&format!("epoch_{e:04}.safetensors"), &[])?;
-        }
-        run.save_policy("latest.safetensors", &[])?;
-        run.save_state()?;
-        let _ = loss_curve(&out.join("loss.png"), &train_pts, &val_pts);
+        run.end_epoch(&data.val, &mut prog)?;
     }
     // a run stopped by max_steps inside an epoch ends with a validation of where it stopped
     // (a Ctrl-C stop does not wait for one)
     if stopped && run.batch_in_epoch > 0 && run.step >= max_steps && !stop_requested() {
         let epoch = run.epoch;
-        run.validate_and_log(&data.val, epoch, &mut log, &mut val_pts, t0)?;
+        run.validate_and_log(&data.val, epoch, &mut prog)?;
     }
     run.save_policy("latest.safetensors", &[])?;
     run.save_state()?;
-    let _ = loss_curve(&out.join("loss.png"), &train_pts, &val_pts);
+    prog.curve(&out);
     bar.finish_and_clear();
     Ok(TrainSummary {
         out_dir: out,
         steps: run.step,
         epochs: run.epoch,
-        first_loss,
-        last_loss,
+        first_loss: prog.first_loss,
+        last_loss: prog.last_loss,
         best_val_loss: run.best_val,
-        samples_per_s: samples_done as f64 / t0.elapsed().as_secs_f64().max(1e-9),
+        samples_per_s: prog.samples_per_s(),
         stopped_early: stopped,
     })
+}
+
+/// What a run has logged: `train_log.csv`, the curves of `loss.png`, the losses and samples of
+/// this invocation (the summary's figures).
+struct Progress {
+    log: CsvLog,
+    train_pts: Series,
+    val_pts: Series,
+    t0: Instant,
+    first_loss: f64,
+    last_loss: f64,
+    samples_done: usize,
+}
+
+impl Progress {
+    /// Opens `out/train_log.csv` (on resume keeping the rows up to `resume_step`).
+    fn open(out: &Path, resume_step: Option<u64>) -> Result<Self> {
+        let (log, train_pts, val_pts) = CsvLog::open(&out.join("train_log.csv"), resume_step)?;
+        Ok(Self {
+            log,
+            train_pts,
+            val_pts,
+            t0: Instant::now(),
+            first_loss: f64::NAN,
+            last_loss: f64::NAN,
+            samples_done: 0,
+        })
+    }
+
+    fn samples_per_s(&self) -> f64 {
+        self.samples_done as f64 / self.t0.elapsed().as_secs_f64().max(1e-9)
+    }
+
+    /// Records the step `run` has just made (a log row every `log_every_steps`, and the
+    /// first); returns the samples/s so far.
+    fn step(&mut self, run: &Run, s: &StepOut, lr: f64) -> f64 {
+        self.samples_done += s.samples;
+        if self.first_loss.is_nan() {
+            self.first_loss = s.loss;
+        }
+        self.last_loss = s.loss;
+        let sps = self.samples_per_s();
+        if run.step.is_multiple_of(run.cfg.log_every_steps) || run.step == 1 {
+            self.train_pts.push((run.step, s.loss));
+            self.log.row(&[
+                run.step.to_string(),
+                run.epoch.to_string(),
+                format!("{:.6}", s.loss),
+                format!("{lr:.6e}"),
+                format!("{:.4}", s.gnorm),
+                format!("{:.6}", s.decay),
+                String::new(),
+                format!("{sps:.1}"),
+                format!("{:.1}", self.t0.elapsed().as_secs_f64()),
+            ]);
+        }
+        sps
+    }
+
+    /// Records validation loss `v` of `epoch` at `step`.
+    fn val(&mut self, step: u64, epoch: u64, v: f64) {
+        self.val_pts.push((step, v));
+        self.log.row(&[
+            step.to_string(),
+            epoch.to_string(),
+            String::new(),
+            String::new(),
+            String::new(),
+            String::new(),
+            format!("{v:.6}"),
+            String::new(),
+            format!("{:.1}", self.t0.elapsed().as_secs_f64()),
+        ]);
+    }
+
+    /// Redraws `out/loss.png` (a plotting failure does not stop training).
+    fn curve(&self, out: &Path) {
+        let _ = loss_curve(&out.join("loss.png"), &self.train_pts, &self.val_pts);
+    }
 }
 
 /// `cfg` with the command line's dataset, step budget and run folder applied, validated.
