@@ -11,6 +11,7 @@ from typing import IO, Any, Protocol
 
 import numpy as np
 
+from . import termination
 from .arrays import FloatArray, ImageArray
 from .chunk import ChunkExecutor
 from .config import TaskConfig
@@ -245,6 +246,7 @@ def run_episode(
     next_tick = time.monotonic()
     steps = 0
     for _ in range(max_steps):
+        termination.check()
         stamp = clock.now_ns()
         action = policy.act(env, obs, stamp)
         if trace is not None:

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from . import termination
 from .arrays import ImageArray
 from .bridge import (
     Clock,
@@ -32,15 +33,6 @@ from .config import TASK_NAMES, ConfigError, RosNames, TaskConfig, load_config, 
 from .envs.base import SimEnv
 
 log = logging.getLogger("sim_bridge")
-
-
-class Terminated(Exception):
-    """SIGTERM arrived: unwind (the `finally` blocks flush the trace and close the transport)."""
-
-
-def _on_sigterm(signum: int, frame: object) -> None:
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second one must not interrupt the clean-up
-    raise Terminated(f"signal {signum}")
 
 
 def _parse_episode_list(text: str | None, n: int) -> set[int]:
@@ -322,15 +314,19 @@ def main(argv: list[str] | None = None) -> int:
         logging.getLogger(noisy).setLevel(logging.WARNING)
     # SIGTERM: stop at once, unwinding (trace flushed, transport closed); exit status 128 + 15
     in_main = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, _on_sigterm) if in_main else None
+    previous = signal.signal(signal.SIGTERM, termination.on_sigterm) if in_main else None
     try:
-        return int(args.func(args))
+        status = int(args.func(args))
+        # a SIGTERM whose raise a C callback dropped, after the last step's check
+        termination.check()
+        return status
     except (NotImplementedError, ConfigError) as e:
         log.error("%s", e)
         return 2
-    except Terminated as e:
+    except termination.Terminated as e:
         log.warning("terminated (%s): stopped cleanly", e)
-        return 128 + signal.SIGTERM
+        return termination.EXIT_STATUS
     finally:
         if in_main:
             signal.signal(signal.SIGTERM, previous)
+            termination.clear()
