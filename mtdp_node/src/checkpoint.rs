@@ -525,6 +525,15 @@ pub fn seeded_var_builder(
     VarBuilder::from_backend(Box::new(backend), DType::F32, device.clone())
 }
 
+/// The variables of `varmap` by name (handles to the same storage: setting one sets the map's).
+pub fn varmap_vars(varmap: &candle_nn::VarMap) -> Result<BTreeMap<String, candle_core::Var>> {
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| Error::config("VarMap lock poisoned"))?;
+    Ok(data.iter().map(|(k, v)| (k.clone(), v.clone())).collect())
+}
+
 /// Plain (non-variable) copies of every tensor of `varmap`, sorted by name.
 pub fn varmap_tensors(varmap: &candle_nn::VarMap) -> Result<BTreeMap<String, Tensor>> {
     let data = varmap

@@ -98,13 +98,7 @@ fn case(cfg: &PolicyConfig, b: usize, seed: u64) -> Case {
     let vb = mtdp::checkpoint::seeded_var_builder(&vm, seed, &dev);
     let model = cfg.model.build(vb.pp("model")).unwrap();
     let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(seed + 1);
-    let vars: BTreeMap<String, Var> = vm
-        .data()
-        .lock()
-        .unwrap()
-        .iter()
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
+    let vars = mtdp::checkpoint::varmap_vars(&vm).unwrap();
     for v in vars.values() {
         let r = (randn(&mut rng, v.dims(), &dev).unwrap() * 0.1).unwrap();
         v.set(&r).unwrap();

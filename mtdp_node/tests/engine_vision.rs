@@ -8,8 +8,6 @@
 
 mod common;
 
-use std::collections::BTreeMap;
-
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use common::{rel, values};
@@ -67,13 +65,7 @@ fn check(name: &str, spec: &ObsSpec, n: usize, seed: u64) {
     )
     .unwrap();
     let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(seed);
-    let vars: BTreeMap<String, candle_core::Var> = vm
-        .data()
-        .lock()
-        .unwrap()
-        .iter()
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
+    let vars = mtdp::checkpoint::varmap_vars(&vm).unwrap();
     // every weight random: norm scales around 1, shifts and the heads' biases around 0,
     // convolutions and linears at He scale (so activations neither vanish nor explode)
     for (k, v) in &vars {

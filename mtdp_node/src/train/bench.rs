@@ -76,13 +76,7 @@ pub fn bench_train(cfg: &TrainConfig, steps: usize, warmup: usize) -> Result<Tra
         norm.insert(l.name.clone(), Affine::identity(l.dim, &dev)?);
     }
     let (policy, vm) = Policy::init_trainable(p.clone(), norm, cfg.seed, &dev)?;
-    let vars: std::collections::BTreeMap<String, candle_core::Var> = vm
-        .data()
-        .lock()
-        .map_err(|_| Error::config("VarMap lock poisoned"))?
-        .iter()
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
+    let vars = crate::checkpoint::varmap_vars(&vm)?;
     let params: usize = vars.values().map(|v| v.elem_count()).sum();
     let workers = cfg.resolved_workers();
     let mut fast = FastBackend::new(

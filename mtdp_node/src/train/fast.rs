@@ -539,13 +539,7 @@ mod tests {
             norm.insert(l.name.clone(), Affine::identity(l.dim, &dev).unwrap());
         }
         let (policy, vm) = Policy::init_trainable(cfg.clone(), norm, 5, &dev).unwrap();
-        let vars: BTreeMap<String, Var> = vm
-            .data()
-            .lock()
-            .unwrap()
-            .iter()
-            .map(|(k, v)| (k.clone(), v.clone()))
-            .collect();
+        let vars = crate::checkpoint::varmap_vars(&vm).unwrap();
         // every weight random, so the zero-initialised gates pass d(cond) back to the trunks
         let mut rng = StdRng::seed_from_u64(9);
         for (k, v) in &vars {

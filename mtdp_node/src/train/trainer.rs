@@ -168,14 +168,6 @@ impl CsvLog {
     }
 }
 
-fn named_vars(vm: &candle_nn::VarMap) -> Result<BTreeMap<String, Var>> {
-    let d = vm
-        .data()
-        .lock()
-        .map_err(|_| Error::config("VarMap lock poisoned"))?;
-    Ok(d.iter().map(|(k, v)| (k.clone(), v.clone())).collect())
-}
-
 /// The optimizer state of the engine a run trains on.
 enum EngineState {
     /// candle autograd, AdamW and EMA over candle tensors.
@@ -661,7 +653,7 @@ impl Run<'_> {
         let normalizer = fit_normalizer(cfg, &data.train, &dev)?;
         let (policy, varmap) =
             Policy::init_trainable(cfg.policy.clone(), normalizer, cfg.seed, &dev)?;
-        let vars = named_vars(&varmap)?;
+        let vars = crate::checkpoint::varmap_vars(&varmap)?;
         let workers = planned_workers(cfg, opts);
         let (engine, engine_meta) = build_engine(cfg, &policy, &vars, workers)?;
         let mut run = Run {
