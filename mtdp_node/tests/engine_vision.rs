@@ -22,18 +22,6 @@ use mtdp::vision::{ObsEncoder, PoolHead, VisionConfig, VisionNorm};
 /// trunk's ~20 layers carries a few percent of its largest entry at most.
 const BF16_TOL: f32 = 5e-2;
 
-fn camera(name: &str, height: usize, width: usize) -> CameraSpec {
-    CameraSpec {
-        name: name.into(),
-        height,
-        width,
-        crop: None,
-        resize: None,
-        resize_antialias: true,
-        center_rounding: Default::default(),
-    }
-}
-
 fn spec(cameras: Vec<CameraSpec>, pool: PoolHead, share: bool, width: usize) -> ObsSpec {
     ObsSpec {
         cameras,
@@ -165,7 +153,10 @@ fn check(name: &str, spec: &ObsSpec, n: usize, seed: u64) {
 #[test]
 fn two_cameras_spatial_softmax_with_temperature() {
     let s = spec(
-        vec![camera("agentview", 40, 40), camera("wrist", 48, 36)],
+        vec![
+            CameraSpec::new("agentview", 40, 40, None),
+            CameraSpec::new("wrist", 48, 36, None),
+        ],
         PoolHead::SpatialSoftmax {
             num_keypoints: 8,
             out_dim: 12,
@@ -180,7 +171,10 @@ fn two_cameras_spatial_softmax_with_temperature() {
 #[test]
 fn shared_trunk_global_average_on_odd_sizes() {
     let s = spec(
-        vec![camera("left", 37, 33), camera("right", 29, 45)],
+        vec![
+            CameraSpec::new("left", 37, 33, None),
+            CameraSpec::new("right", 29, 45, None),
+        ],
         PoolHead::GlobalAvg,
         true,
         16,
@@ -191,7 +185,7 @@ fn shared_trunk_global_average_on_odd_sizes() {
 #[test]
 fn wider_trunk_single_camera() {
     let s = spec(
-        vec![camera("image", 58, 58)],
+        vec![CameraSpec::new("image", 58, 58, None)],
         PoolHead::SpatialSoftmax {
             num_keypoints: 16,
             out_dim: 32,

@@ -364,18 +364,8 @@ fn image_encoder_on_the_engine_matches_candle() {
     use mtdp::vision::{PoolHead, VisionConfig};
     let dev = Device::Cpu;
     let mut cfg = mtdp::presets::policy_config("tiny", "mtdp").unwrap();
-    let cam = |name: &str, h: usize, w: usize| CameraSpec {
-        name: name.into(),
-        height: h,
-        width: w,
-        crop: None,
-        resize: None,
-        resize_antialias: true,
-        center_rounding: Default::default(),
-    };
-    let mut front = cam("front", 48, 48);
-    front.crop = Some((42, 42));
-    let mut wrist = cam("wrist", 60, 52);
+    let front = CameraSpec::new("front", 48, 48, Some((42, 42)));
+    let mut wrist = CameraSpec::new("wrist", 60, 52, None);
     wrist.resize = Some((40, 36));
     cfg.obs.cameras = vec![front, wrist];
     cfg.obs.vision = Some(VisionConfig {

@@ -493,18 +493,9 @@ mod tests {
     /// gradient).
     fn image_policy() -> PolicyConfig {
         let mut cfg = crate::presets::policy_config("tiny", "mtdp").unwrap();
-        let cam = |name: &str, h: usize, w: usize, crop: Option<(usize, usize)>| CameraSpec {
-            name: name.into(),
-            height: h,
-            width: w,
-            crop,
-            resize: None,
-            resize_antialias: true,
-            center_rounding: Default::default(),
-        };
         cfg.obs.cameras = vec![
-            cam("image", 40, 40, Some((36, 36))),
-            cam("wrist", 48, 40, None),
+            CameraSpec::new("image", 40, 40, Some((36, 36))),
+            CameraSpec::new("wrist", 48, 40, None),
         ];
         cfg.obs.vision = Some(VisionConfig {
             pool: PoolHead::SpatialSoftmax {
