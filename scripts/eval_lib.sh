@@ -75,3 +75,33 @@ for d in sorted(p for p in out.iterdir() if p.is_dir()):
     print(row)
 PY
 }
+
+# train_run CONFIG RUN MTDP: trains CONFIG into the folder RUN with the `mtdp` binary MTDP until
+# RUN/latest.safetensors holds the config's whole budget (`max_steps`, else `num_epochs`), then
+# marks RUN/done. Resumable: a finished run is not trained again, an interrupted one continues
+# with --resume. Log: RUN/train.out.
+train_run() {
+  local cfg=$1 run=$2 mtdp=$3
+  [ -f "$cfg" ] || { echo "train: no training config $cfg" >&2; return 2; }
+  if [ -f "$run/done" ]; then
+    echo "train: $(basename "$run") done before ($run)"
+    return 0
+  fi
+  local resume=()
+  [ -f "$run/latest.state.safetensors" ] && resume=(--resume)
+  echo "train: $(basename "$run") ($cfg${resume[*]:+, resuming})"
+  mkdir -p "$run"
+  "$mtdp" train --config "$cfg" --out "$run" --quiet "${resume[@]}" >> "$run/train.out" 2>&1 \
+    || { echo "train: $(basename "$run") failed (log: $run/train.out)" >&2; return 1; }
+  # The trainer's last line ("N steps (E epochs) in ...") says "stopped early" when it ended
+  # before num_epochs: done when that is the config's max_steps, not when a signal stopped it.
+  local last steps budget
+  last=$(tail -n 1 "$run/train.out")
+  steps=${last%% steps*}
+  budget=$(sed -n 's/^max_steps: *//p' "$cfg")
+  if [[ $last == *"stopped early"* ]] && [ "$steps" != "$budget" ]; then
+    echo "train: $(basename "$run") stopped early at step $steps ($run/train.out)" >&2
+    return 1
+  fi
+  touch "$run/done"
+}

@@ -37,32 +37,7 @@ mkdir -p "$out"
 params=config/pusht_lowdim_mtdp.yaml
 
 # train VARIANT: runs/<name>/latest.safetensors once the whole budget is trained.
-train() {
-  local cfg=config/train/pusht_lowdim_mtdp_$1.yaml
-  local run=runs/pusht_lowdim_mtdp_$1
-  [ -f "$cfg" ] || { echo "table3.sh: no training config $cfg" >&2; return 2; }
-  if [ -f "$run/done" ]; then
-    echo "train: $1 done before ($run)"
-    return 0
-  fi
-  local resume=()
-  [ -f "$run/latest.state.safetensors" ] && resume=(--resume)
-  echo "train: $1 ($cfg${resume:+, resuming})"
-  mkdir -p "$run"
-  "$mtdp" train --config "$cfg" --quiet "${resume[@]}" >> "$run/train.out" 2>&1 \
-    || { echo "train: $1 failed (log: $run/train.out)" >&2; return 1; }
-  # The trainer's last line ("N steps (E epochs) in ...") says "stopped early" when it ended
-  # before num_epochs: done when that is the config's max_steps, not when a signal stopped it.
-  local last steps budget
-  last=$(tail -n 1 "$run/train.out")
-  steps=${last%% steps*}
-  budget=$(sed -n 's/^max_steps: *//p' "$cfg")
-  if [[ $last == *"stopped early"* ]] && [ "$steps" != "$budget" ]; then
-    echo "train: $1 stopped early at step $steps ($run/train.out)" >&2
-    return 1
-  fi
-  touch "$run/done"
-}
+train() { train_run "config/train/pusht_lowdim_mtdp_$1.yaml" "runs/pusht_lowdim_mtdp_$1" "$mtdp"; }
 
 # Each variant is evaluated as soon as it is trained, so an interrupted run leaves whole rows.
 [ "$train_only" = 1 ] || eval_run "$out" m_self_attention "$episodes" "$params" --node "$node" || true

@@ -5,11 +5,13 @@
 //! Activations are channel-last, `(b, t, c)` row-major (a row per time step), so a window of
 //! `k` consecutive time steps is `k * c` contiguous values: the im2col matrix is built from
 //! row copies, and the weights are repacked once per step into the matching `(out, k, in)`
-//! order (PyTorch stores `(out, in, k)`; transposed convolutions `(in, out, k)`).
+//! order (PyTorch stores `(out, in, k)`; transposed convolutions `(in, out, k)`). The GEMMs and
+//! the bias are [`super::im2col`]'s.
 
 use std::ops::Range;
 
-use super::gemm::{gemm, Isa, Trans};
+use super::gemm::Isa;
+use super::im2col::{self, Shape};
 use super::params::Layout;
 use crate::{Error, Result};
 
@@ -127,16 +129,7 @@ impl Conv {
         let (ci, co, k) = (self.c_in, self.c_out, self.k);
         out.resize(self.gemm_cols() * self.col_width(), 0.0);
         match self.kind {
-            Kind::Forward { .. } => {
-                // (out, in, k) -> (out, k, in)
-                for o in 0..co {
-                    for c in 0..ci {
-                        for j in 0..k {
-                            out[(o * k + j) * ci + c] = w[(o * ci + c) * k + j];
-                        }
-                    }
-                }
-            }
+            Kind::Forward { .. } => im2col::repack(w, (co, ci, k), out),
             Kind::Up2 => {
                 // y[2m] = [x[m-1], x[m]] . [W3; W1], y[2m+1] = [x[m], x[m+1]] . [W2; W0]
                 let taps = [[3, 1], [2, 0]];
@@ -160,15 +153,7 @@ impl Conv {
         let g = &mut g[self.w.clone()];
         let (ci, co, k) = (self.c_in, self.c_out, self.k);
         match self.kind {
-            Kind::Forward { .. } => {
-                for o in 0..co {
-                    for c in 0..ci {
-                        for j in 0..k {
-                            g[(o * ci + c) * k + j] += dw[(o * k + j) * ci + c];
-                        }
-                    }
-                }
-            }
+            Kind::Forward { .. } => im2col::unpack_add(dw, (co, ci, k), g),
             Kind::Up2 => {
                 let taps = [[3, 1], [2, 0]];
                 for (phase, tap) in taps.iter().enumerate() {
@@ -267,21 +252,8 @@ impl Conv {
                 &mut tape.z
             }
         };
-        gemm(
-            isa,
-            Trans::N,
-            Trans::T,
-            rows,
-            n,
-            w,
-            &tape.col,
-            w,
-            &tape.w,
-            w,
-            out,
-            n,
-            false,
-        );
+        let sh = Shape { rows, n, cw: w };
+        im2col::forward(isa, sh, &tape.col, &tape.w, &mut out[..rows * n]);
         if let Kind::Up2 = self.kind {
             let wins = t + 1;
             for bi in 0..b {
@@ -295,9 +267,7 @@ impl Conv {
             }
         }
         if let Some(bias) = bias {
-            for r in y[..b * to * co].chunks_exact_mut(co) {
-                r.iter_mut().zip(bias).for_each(|(y, b)| *y += b);
-            }
+            im2col::add_bias(&mut y[..b * to * co], bias);
         }
     }
 
@@ -319,10 +289,7 @@ impl Conv {
         let co = self.c_out;
         let to = self.t_out(t);
         if let Some(bias) = &self.b {
-            let gb = &mut g[bias.clone()];
-            for r in dy[..b * to * co].chunks_exact(co) {
-                gb.iter_mut().zip(r).for_each(|(g, d)| *g += d);
-            }
+            im2col::bias_grad(&dy[..b * to * co], &mut g[bias.clone()]);
         }
         // the GEMM's output gradient
         let dz: &[f32] = match self.kind {
@@ -343,40 +310,11 @@ impl Conv {
                 &s.dz
             }
         };
-        s.dw.resize(n * w, 0.0);
-        gemm(
-            isa,
-            Trans::T,
-            Trans::N,
-            n,
-            w,
-            rows,
-            dz,
-            n,
-            &tape.col,
-            w,
-            &mut s.dw,
-            w,
-            false,
-        );
+        let sh = Shape { rows, n, cw: w };
+        let dcol = dx.is_some().then_some(&mut s.dcol);
+        im2col::backward(isa, sh, dz, (&tape.col, &tape.w), &mut s.dw, dcol);
         self.unpack_add(&s.dw, g);
         if let Some(dx) = dx {
-            s.dcol.resize(rows * w, 0.0);
-            gemm(
-                isa,
-                Trans::N,
-                Trans::N,
-                rows,
-                w,
-                n,
-                dz,
-                n,
-                &tape.w,
-                w,
-                &mut s.dcol,
-                w,
-                false,
-            );
             let dx = &mut dx[..b * t * self.c_in];
             if !acc_dx {
                 dx.fill(0.0);

@@ -3,13 +3,13 @@
 //!
 //! Activations are channel-last, `(n, h, w, c)` row-major (a row of `c` values per pixel), so
 //! one tap of a window is `c` contiguous values and the im2col matrix is built from row copies
-//! (a whole kernel row at a time where the stride is 1). The weights are repacked once per
-//! step from PyTorch's `(out, in, kh, kw)` into the matching `(out, kh, kw, in)` order; the
-//! weight gradient is unpacked back.
+//! (a whole kernel row at a time where the stride is 1); the GEMMs, the weight repacking and
+//! the bias are [`super::im2col`]'s.
 
 use std::ops::Range;
 
-use super::gemm::{gemm, Isa, Trans};
+use super::gemm::Isa;
+use super::im2col::{self, Shape};
 use super::params::Layout;
 use crate::{Error, Result};
 
@@ -102,31 +102,9 @@ impl Conv2d {
         self.k * self.k * self.c_in
     }
 
-    /// `(out, in, kh, kw)` -> `(out, kh, kw, in)`.
-    fn repack(&self, p: &[f32], out: &mut Vec<f32>) {
-        let w = &p[self.w.clone()];
-        let (ci, co, kk) = (self.c_in, self.c_out, self.k * self.k);
-        out.resize(co * kk * ci, 0.0);
-        for o in 0..co {
-            for c in 0..ci {
-                for j in 0..kk {
-                    out[(o * kk + j) * ci + c] = w[(o * ci + c) * kk + j];
-                }
-            }
-        }
-    }
-
-    /// Adds the GEMM-ordered weight gradient `dw` into `g` in PyTorch's order.
-    fn unpack_add(&self, dw: &[f32], g: &mut [f32]) {
-        let g = &mut g[self.w.clone()];
-        let (ci, co, kk) = (self.c_in, self.c_out, self.k * self.k);
-        for o in 0..co {
-            for c in 0..ci {
-                for j in 0..kk {
-                    g[(o * ci + c) * kk + j] += dw[(o * kk + j) * ci + c];
-                }
-            }
-        }
+    /// `(c_out, c_in, taps)` of the weights.
+    fn dims(&self) -> (usize, usize, usize) {
+        (self.c_out, self.c_in, self.k * self.k)
     }
 
     /// For output coordinate `o` along one axis of length `len`: the first input index of
@@ -218,33 +196,16 @@ impl Conv2d {
         y: &mut [f32],
         tape: &mut Conv2dTape,
     ) {
-        let (ho, wo) = self.out_size(h, w);
-        let (rows, cw, co) = (n * ho * wo, self.col_width(), self.c_out);
+        let sh = self.shape(n, h, w);
         (tape.n, tape.h, tape.wd) = (n, h, w);
         self.im2col(x, n, h, w, &mut tape.col);
-        if !(self.frozen && tape.w.len() == co * cw) {
-            self.repack(p, &mut tape.w);
+        if !(self.frozen && tape.w.len() == sh.n * sh.cw) {
+            im2col::repack(&p[self.w.clone()], self.dims(), &mut tape.w);
         }
-        gemm(
-            isa,
-            Trans::N,
-            Trans::T,
-            rows,
-            co,
-            cw,
-            &tape.col,
-            cw,
-            &tape.w,
-            cw,
-            y,
-            co,
-            false,
-        );
+        let y = &mut y[..sh.rows * sh.n];
+        im2col::forward(isa, sh, &tape.col, &tape.w, y);
         if let Some(b) = &self.b {
-            let bias = &p[b.clone()];
-            for r in y[..rows * co].chunks_exact_mut(co) {
-                r.iter_mut().zip(bias).for_each(|(y, b)| *y += b);
-            }
+            im2col::add_bias(y, &p[b.clone()]);
         }
     }
 
@@ -262,53 +223,30 @@ impl Conv2d {
         s: &mut Conv2dScratch,
     ) {
         let (n, h, w) = (tape.n, tape.h, tape.wd);
-        let (ho, wo) = self.out_size(h, w);
-        let (rows, cw, co) = (n * ho * wo, self.col_width(), self.c_out);
+        let sh = self.shape(n, h, w);
+        let dy = &dy[..sh.rows * sh.n];
         if let Some(b) = &self.b {
-            let gb = &mut g[b.clone()];
-            for r in dy[..rows * co].chunks_exact(co) {
-                gb.iter_mut().zip(r).for_each(|(g, d)| *g += d);
-            }
+            im2col::bias_grad(dy, &mut g[b.clone()]);
         }
-        s.dw.resize(co * cw, 0.0);
-        gemm(
-            isa,
-            Trans::T,
-            Trans::N,
-            co,
-            cw,
-            rows,
-            dy,
-            co,
-            &tape.col,
-            cw,
-            &mut s.dw,
-            cw,
-            false,
-        );
-        self.unpack_add(&s.dw, g);
+        let dcol = dx.is_some().then_some(&mut s.dcol);
+        im2col::backward(isa, sh, dy, (&tape.col, &tape.w), &mut s.dw, dcol);
+        im2col::unpack_add(&s.dw, self.dims(), &mut g[self.w.clone()]);
         if let Some(dx) = dx {
-            s.dcol.resize(rows * cw, 0.0);
-            gemm(
-                isa,
-                Trans::N,
-                Trans::N,
-                rows,
-                cw,
-                co,
-                dy,
-                co,
-                &tape.w,
-                cw,
-                &mut s.dcol,
-                cw,
-                false,
-            );
             let dx = &mut dx[..n * h * w * self.c_in];
             if !acc_dx {
                 dx.fill(0.0);
             }
             self.col2im(&s.dcol, n, h, w, dx);
+        }
+    }
+
+    /// The GEMM of one forward over `n` images of `h x w`.
+    fn shape(&self, n: usize, h: usize, w: usize) -> Shape {
+        let (ho, wo) = self.out_size(h, w);
+        Shape {
+            rows: n * ho * wo,
+            n: self.c_out,
+            cw: self.col_width(),
         }
     }
 

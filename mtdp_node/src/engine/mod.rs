@@ -12,6 +12,7 @@ pub mod conv;
 pub mod conv2d;
 pub mod gemm;
 pub mod group_norm;
+pub(crate) mod im2col;
 pub mod math;
 pub mod net;
 pub mod ops;

@@ -1,0 +1,124 @@
+//! The GEMM half of a convolution as im2col-GEMM, shared by the 1-D ([`super::conv`]) and 2-D
+//! ([`super::conv2d`]) convolutions: they build the im2col matrix of their own geometry, this
+//! module does the rest.
+//!
+//! With `col` the `(rows, cw)` im2col matrix (a row per output position, `cw = taps * c_in`
+//! values: each tap's `c_in` channels in turn) and `w` the weights as `(n, cw)` rows (`n`
+//! outputs), the forward is `y = col . w^T`; the backward is `dw = dy^T . col` and
+//! `dcol = dy . w`. PyTorch stores weights `(out, in, taps...)`: [`repack`] and
+//! [`unpack_add`] convert to and from the `(out, taps, in)` order of the GEMM.
+
+use super::gemm::{gemm, Isa, Trans};
+
+/// `(c_out, c_in, taps)` weights (PyTorch's order, the taps flattened) into the GEMM's
+/// `(c_out, taps, c_in)` rows.
+pub(crate) fn repack(w: &[f32], (co, ci, taps): (usize, usize, usize), out: &mut Vec<f32>) {
+    out.resize(co * taps * ci, 0.0);
+    for o in 0..co {
+        for c in 0..ci {
+            for j in 0..taps {
+                out[(o * taps + j) * ci + c] = w[(o * ci + c) * taps + j];
+            }
+        }
+    }
+}
+
+/// Adds a weight gradient in the GEMM's `(c_out, taps, c_in)` order into `g` in PyTorch's
+/// `(c_out, c_in, taps)` order (the inverse of [`repack`]).
+pub(crate) fn unpack_add(dw: &[f32], (co, ci, taps): (usize, usize, usize), g: &mut [f32]) {
+    for o in 0..co {
+        for c in 0..ci {
+            for j in 0..taps {
+                g[(o * ci + c) * taps + j] += dw[(o * taps + j) * ci + c];
+            }
+        }
+    }
+}
+
+/// Adds `bias` (one value per channel) to every row of `y`.
+pub(crate) fn add_bias(y: &mut [f32], bias: &[f32]) {
+    for r in y.chunks_exact_mut(bias.len()) {
+        r.iter_mut().zip(bias).for_each(|(y, b)| *y += b);
+    }
+}
+
+/// Adds the bias gradient (the column sums of `dy`) into `gb`.
+pub(crate) fn bias_grad(dy: &[f32], gb: &mut [f32]) {
+    for r in dy.chunks_exact(gb.len()) {
+        gb.iter_mut().zip(r).for_each(|(g, d)| *g += d);
+    }
+}
+
+/// The shape of one im2col GEMM: `rows` output positions, `n` outputs per position, `cw`
+/// values per im2col row.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Shape {
+    pub rows: usize,
+    pub n: usize,
+    pub cw: usize,
+}
+
+/// `y (rows, n) = col (rows, cw) . w (n, cw)^T` (overwrites `y`).
+pub(crate) fn forward(isa: Isa, s: Shape, col: &[f32], w: &[f32], y: &mut [f32]) {
+    gemm(
+        isa,
+        Trans::N,
+        Trans::T,
+        s.rows,
+        s.n,
+        s.cw,
+        col,
+        s.cw,
+        w,
+        s.cw,
+        y,
+        s.n,
+        false,
+    );
+}
+
+/// From the output gradient `dy (rows, n)`: the weight gradient `dw (n, cw)` in the GEMM's
+/// order and, when asked, the im2col gradient `dcol (rows, cw)` (both overwritten).
+pub(crate) fn backward(
+    isa: Isa,
+    s: Shape,
+    dy: &[f32],
+    (col, w): (&[f32], &[f32]),
+    dw: &mut Vec<f32>,
+    dcol: Option<&mut Vec<f32>>,
+) {
+    dw.resize(s.n * s.cw, 0.0);
+    gemm(
+        isa,
+        Trans::T,
+        Trans::N,
+        s.n,
+        s.cw,
+        s.rows,
+        dy,
+        s.n,
+        col,
+        s.cw,
+        dw,
+        s.cw,
+        false,
+    );
+    if let Some(dcol) = dcol {
+        dcol.resize(s.rows * s.cw, 0.0);
+        gemm(
+            isa,
+            Trans::N,
+            Trans::N,
+            s.rows,
+            s.cw,
+            s.n,
+            dy,
+            s.n,
+            w,
+            s.cw,
+            dcol,
+            s.cw,
+            false,
+        );
+    }
+}
