@@ -37,7 +37,7 @@ policy:
     cond_predict_scale: true
   schedule:
     num_train_timesteps: 100
-    beta_schedule: candcos_cap_v2
+    beta_schedule: squaredcos_cap_v2
     clip_sample: true
     prediction_type: epsilon
   sampler:

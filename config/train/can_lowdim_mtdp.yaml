@@ -42,7 +42,7 @@ policy:
     n_cond_layers: 0
   schedule:
     num_train_timesteps: 100
-    beta_schedule: candcos_cap_v2
+    beta_schedule: squaredcos_cap_v2
     clip_sample: true
     prediction_type: epsilon
   sampler:

@@ -3,7 +3,7 @@
 # at the PushT Table II size (down_dims 64/128/256, kernel 5, 8 groups, step embedding 128) and
 # diffusion_policy's UNet optimizer (AdamW 1e-4, betas 0.95 / 0.999, decay 1e-6); the state of
 # square_lowdim_mtdp.yaml (23 per step, global condition To x 23 = 46); horizon 16, To 2, Ta 8
-# (diffusion_policy's robomimic UNet setting); batch 64, 20 epochs as the transformer rows.
+# (diffusion_policy's robomimic UNet setting); batch 64, 60 epochs as the transformer rows.
 # Data: python -m sim_bridge_py collect --task square --episodes 200 --no-images
 #         --out data/square_expert_200_lowdim.hdf5
 name: square_lowdim_dp_unet
@@ -55,7 +55,7 @@ ema:
   power: 0.75
   max_value: 0.9999
 batch_size: 64
-num_epochs: 20
+num_epochs: 60
 checkpoint_every_epochs: 5
 val_every_epochs: 1
 log_every_steps: 10

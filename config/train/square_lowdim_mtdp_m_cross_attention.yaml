@@ -4,7 +4,8 @@
 # gripper fingers (2) and the object state (14, robosuite's `object-state`: nut pose and its
 # offset to the gripper): cond 23 per step; horizon 10, To 2, Ta 8 (diffusion_policy's robomimic
 # transformer setting); 4 layers, n_emb 128 (the paper: 8 layers, n_emb 256); batch 64, no
-# dropout; cosine over 20 epochs (~10k steps: the budget of every Square cell).
+# dropout; cosine over 60 epochs (~31k steps: the budget of every Square cell; at 20 epochs
+# MTDP succeeded in 1 of 50 test episodes).
 # Data: python -m sim_bridge_py collect --task square --episodes 200 --no-images
 #         --out data/square_expert_200_lowdim.hdf5
 name: square_lowdim_mtdp_m_cross_attention
@@ -61,7 +62,7 @@ ema:
   power: 0.75
   max_value: 0.9999
 batch_size: 64
-num_epochs: 20
+num_epochs: 60
 checkpoint_every_epochs: 5
 val_every_epochs: 1
 log_every_steps: 10
