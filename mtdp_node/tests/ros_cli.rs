@@ -186,6 +186,7 @@ fn ros_cli_shipped_parameter_files_match_their_checkpoints() {
         "pusht_lowdim_mudp.yaml",
         "pusht_lowdim_mudp_i.yaml",
         "robosuite_can_lowdim_mtdp.yaml",
+        "robosuite_square_lowdim_mtdp.yaml",
     ] {
         assert!(
             checked.iter().any(|c| c == want),
