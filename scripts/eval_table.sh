@@ -37,7 +37,7 @@ bridge_args() {
     pusht_image_*) echo "--obs image" ;;
     robosuite_lift_*) echo "--task lift --sim-config config/sim/lift_64.yaml" ;;
     robosuite_*_lowdim_*) t=${1#robosuite_}; t=${t%%_lowdim_*}; echo "--task $t --sim-config config/sim/${t}_lowdim.yaml" ;;
-    robosuite_*) echo "--task $(echo "${1#robosuite_}" | sed -E 's/_(image_|lowdim_)?(mtdp|mudp|dp_unet|dp_transformer|dp_dit)(_[a-z0-9]+)?$//')" ;;
+    robosuite_*) echo "--task $(echo "${1#robosuite_}" | sed -E 's/_(image_)?(mtdp|mudp|dp_unet|dp_transformer|dp_dit)(_[a-z0-9]+)?$//')" ;;
   esac
 }
 for params in config/*.yaml; do

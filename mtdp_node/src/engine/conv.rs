@@ -127,10 +127,10 @@ impl Conv {
     fn repack(&self, p: &[f32], out: &mut Vec<f32>) {
         let w = &p[self.w.clone()];
         let (ci, co, k) = (self.c_in, self.c_out, self.k);
-        out.resize(self.gemm_cols() * self.col_width(), 0.0);
         match self.kind {
             Kind::Forward { .. } => im2col::repack(w, (co, ci, k), out),
             Kind::Up2 => {
+                out.resize(self.gemm_cols() * self.col_width(), 0.0);
                 // y[2m] = [x[m-1], x[m]] . [W3; W1], y[2m+1] = [x[m], x[m+1]] . [W2; W0]
                 let taps = [[3, 1], [2, 0]];
                 for (phase, tap) in taps.iter().enumerate() {
@@ -236,7 +236,8 @@ impl Conv {
         y: &mut [f32],
         tape: &mut ConvTape,
     ) {
-        let (rows, w, n) = (b * self.gemm_rows(t), self.col_width(), self.gemm_cols());
+        let sh = self.shape(b, t);
+        let (rows, n) = (sh.rows, sh.n);
         let co = self.c_out;
         tape.b = b;
         tape.t = t;
@@ -252,7 +253,6 @@ impl Conv {
                 &mut tape.z
             }
         };
-        let sh = Shape { rows, n, cw: w };
         im2col::forward(isa, sh, &tape.col, &tape.w, &mut out[..rows * n]);
         if let Kind::Up2 = self.kind {
             let wins = t + 1;
@@ -285,7 +285,8 @@ impl Conv {
         s: &mut ConvScratch,
     ) {
         let (b, t) = (tape.b, tape.t);
-        let (rows, w, n) = (b * self.gemm_rows(t), self.col_width(), self.gemm_cols());
+        let sh = self.shape(b, t);
+        let (rows, n) = (sh.rows, sh.n);
         let co = self.c_out;
         let to = self.t_out(t);
         if let Some(bias) = &self.b {
@@ -310,7 +311,6 @@ impl Conv {
                 &s.dz
             }
         };
-        let sh = Shape { rows, n, cw: w };
         let dcol = dx.is_some().then_some(&mut s.dcol);
         im2col::backward(isa, sh, dz, (&tape.col, &tape.w), &mut s.dw, dcol);
         self.unpack_add(&s.dw, g);
@@ -323,8 +323,18 @@ impl Conv {
         }
     }
 
+    /// The GEMM of one forward over `b` samples of length `t`.
+    fn shape(&self, b: usize, t: usize) -> Shape {
+        Shape {
+            rows: b * self.gemm_rows(t),
+            n: self.gemm_cols(),
+            cw: self.col_width(),
+        }
+    }
+
     /// Multiply-adds of one forward over `b` samples of length `t`.
     pub fn macs(&self, b: usize, t: usize) -> f64 {
-        (b * self.gemm_rows(t) * self.gemm_cols() * self.col_width()) as f64
+        let s = self.shape(b, t);
+        (s.rows * s.n * s.cw) as f64
     }
 }

@@ -252,7 +252,7 @@ impl Conv2d {
 
     /// Multiply-adds of one forward over `n` images of `h x w`.
     pub fn macs(&self, n: usize, h: usize, w: usize) -> f64 {
-        let (ho, wo) = self.out_size(h, w);
-        (n * ho * wo * self.c_out * self.col_width()) as f64
+        let s = self.shape(n, h, w);
+        (s.rows * s.n * s.cw) as f64
     }
 }
