@@ -16,7 +16,7 @@
 #   reference    lowdim PushT, 8 layers / n_emb 256, batch 256 (the same config, resized)          mtdp, dp_transformer; 1 and 2 threads
 #   image_small  config/train/pusht_image_small_*.yaml: 64x64 -> 58x58, ResNet-18 GN width 16, batch 32  mtdp, dp_transformer; 2 threads
 #   image        config/train/pusht_image_*.yaml, the paper's: 96x96 -> 84x84, ResNet-18 GN, batch 64  mtdp, dp_transformer; 2 threads
-#   unet         config/train/pusht_lowdim_{dp_unet,mudp}.yaml: down_dims 128/256/512, batch 256  dp_unet, mudp; 2 threads
+#   unet         config/train/pusht_lowdim_{dp_unet,mudp}.yaml resized: down_dims 128/256/512, batch 256  dp_unet, mudp; 2 threads
 # `--engine fast` (the default) appends `engine: fast` and `precision: <--ours-precision, bf16>`
 # to each row's config (a family the fast engine does not train yet falls back to `engine:
 # reference`, shown in the table); `--engine reference` appends `engine: reference` (candle).
@@ -144,7 +144,15 @@ row_threads() {  # size -> the thread counts of its rows
 }
 row_config() {  # family size -> our side's config of that row (nothing: the pair is not a row)
   case $1:$2 in
-    mtdp:ours|dp_transformer:ours|dp_unet:unet|mudp:unet) echo "config/train/pusht_lowdim_$1.yaml" ;;
+    mtdp:ours|dp_transformer:ours) echo "config/train/pusht_lowdim_$1.yaml" ;;
+    # the table's UNet configs (down_dims 64/128/256, batch 64) at the benchmark's size, the
+    # size benches/torch_train.py builds: down_dims 128/256/512, batch 256
+    dp_unet:unet|mudp:unet)
+      sed -e 's/down_dims: \[64, 128, 256\]/down_dims: [128, 256, 512]/' -e 's/batch_size: 64/batch_size: 256/' \
+          "config/train/pusht_lowdim_$1.yaml" >"$work/unet_$1.yaml"
+      grep -q 'down_dims: \[128, 256, 512\]' "$work/unet_$1.yaml" && grep -q 'batch_size: 256' "$work/unet_$1.yaml" \
+        || { echo "compare.sh: config/train/pusht_lowdim_$1.yaml no longer resizes to the unet row's size" >&2; exit 1; }
+      echo "$work/unet_$1.yaml" ;;
     mtdp:reference|dp_transformer:reference)
       sed -e 's/n_layer: 4/n_layer: 8/' -e 's/n_emb: 128/n_emb: 256/' -e 's/batch_size: 64/batch_size: 256/' \
           -e 's/p_drop_attn: 0.0/p_drop_attn: 0.01/' "config/train/pusht_lowdim_$1.yaml" >"$work/ref_$1.yaml"

@@ -3,8 +3,16 @@
 //! heads (SpatialSoftmax with a temperature, global average), one trunk per camera or one
 //! shared, images of odd and unequal sizes, every weight random. The condition rows equal the
 //! candle encoder's output and every parameter's gradient equals `loss.backward()`'s: f32
-//! GEMM paths within 1e-4 relative per tensor (max abs difference over max(1, max |ref|)),
-//! bf16 paths within [`BF16_TOL`].
+//! GEMM paths within 1e-4 relative per tensor (max abs difference over max(1, max |ref|)).
+//!
+//! The bf16 paths are held to the conditioning of the computation itself: at random weights
+//! the trunk's gradients (GroupNorm over a few pixels in the last stages, ReLU and max-pool
+//! switches) move by up to tens of percent when the weights move by one bf16 step, so a fixed
+//! bound would either fail a correct kernel or pass a broken one. The test measures that
+//! sensitivity (the exact f32 path with every weight and pixel scaled by `1 + u`, `u` uniform
+//! in +-2^-8), and a bf16 path's error must stay within [`BF16_FACTOR`] times it per tensor
+//! (a bf16 GEMM rounds its weights, activations and gradients: three such perturbations), and
+//! within [`BF16_TOL`] where the sensitivity is smaller than that.
 
 mod common;
 
@@ -18,9 +26,11 @@ use mtdp::engine::resnet::{CameraBatch, VisionNet, VisionTape};
 use mtdp::policy::randn;
 use mtdp::vision::{ObsEncoder, PoolHead, VisionConfig, VisionNorm};
 
-/// As in `engine_grad.rs`: bf16 inputs are off by up to 2^-9 relative; a gradient through the
-/// trunk's ~20 layers carries a few percent of its largest entry at most.
+/// The bf16 paths' bound where the computation is well conditioned (the condition rows, and
+/// tensors whose measured sensitivity is below `BF16_TOL / BF16_FACTOR`).
 const BF16_TOL: f32 = 5e-2;
+/// A bf16 path's error over the measured bf16-step sensitivity, per tensor (seen: up to 3.0).
+const BF16_FACTOR: f32 = 4.0;
 
 fn spec(cameras: Vec<CameraSpec>, pool: PoolHead, share: bool, width: usize) -> ObsSpec {
     ObsSpec {
@@ -104,6 +114,42 @@ fn check(name: &str, spec: &ObsSpec, n: usize, seed: u64) {
         })
         .collect();
     let (want_out, dcond) = (values(&out), values(&r));
+    // the sensitivity: how far the exact path's gradients move with weights and pixels off by
+    // a bf16 step, the largest over three draws (one draw underestimates it)
+    let mut sensitivity = vec![0f32; layout.slots().len()];
+    for draw in 0..3u64 {
+        let mut st = 0x9e37_79b9_7f4a_7c15u64 ^ draw;
+        let mut jitter = |v: &mut f32| {
+            st = st
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            let u = (st >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0;
+            *v *= 1.0 + u / 256.0;
+        };
+        let mut pp = p.clone();
+        pp.iter_mut().for_each(&mut jitter);
+        let mut px = pixels.clone();
+        px.iter_mut().flatten().for_each(&mut jitter);
+        let cams: Vec<CameraBatch> = px
+            .iter()
+            .zip(&spec.cameras)
+            .map(|(px, c)| CameraBatch {
+                pixels: px,
+                h: c.height,
+                w: c.width,
+            })
+            .collect();
+        let isa = Isa::best(Precision::F32).unwrap_or(Isa::Portable);
+        let (mut tape, mut cond) = (VisionTape::default(), vec![]);
+        let mut g = vec![0f32; layout.len()];
+        net.forward(isa, &pp, &cams, &values(&low), n, &mut cond, &mut tape)
+            .unwrap();
+        net.backward(isa, &pp, &dcond, &mut g, &mut tape).unwrap();
+        for (s, sens) in layout.slots().iter().zip(sensitivity.iter_mut()) {
+            let want = values(grads.get(vars[&s.name].as_tensor()).unwrap());
+            *sens = sens.max(rel(&g[s.range.clone()], &want));
+        }
+    }
     let mut ran = vec![];
     for isa in Isa::available() {
         let tol = match isa.precision() {
@@ -127,12 +173,17 @@ fn check(name: &str, spec: &ObsSpec, n: usize, seed: u64) {
             isa.name()
         );
         let mut worst = (0f32, String::new());
-        for s in layout.slots() {
+        for (s, &sens) in layout.slots().iter().zip(&sensitivity) {
             let want = values(grads.get(vars[&s.name].as_tensor()).unwrap());
             let e = rel(&g[s.range.clone()], &want);
+            let tol = match isa.precision() {
+                Precision::F32 => tol,
+                Precision::Bf16 => tol.max(BF16_FACTOR * sens),
+            };
             assert!(
                 e < tol,
-                "{name} [{}]: gradient of {} off by {e} (tolerance {tol})",
+                "{name} [{}]: gradient of {} off by {e} (tolerance {tol}; a bf16-step \
+                 perturbation of the exact path moves it by {sens})",
                 isa.name(),
                 s.name
             );

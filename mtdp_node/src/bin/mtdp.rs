@@ -87,7 +87,12 @@ enum Cmd {
     Bench(BenchArgs),
     /// Time the batch-1 kernels of this CPU (dense layers at the transformer's and UNet's
     /// shapes with f32 and f16 weights, GELU, Mish), one thread.
-    BenchKernels,
+    BenchKernels {
+        /// Time the training engine's GEMM paths instead: GFLOP/s of every instruction-set
+        /// path this CPU has (bf16 and f32) on the shapes of a training step, one core.
+        #[arg(long)]
+        gemm: bool,
+    },
     /// Train a policy from a YAML config (config/train/*.yaml).
     Train {
         #[arg(long)]
@@ -269,10 +274,14 @@ fn run(cli: Cli) -> Result<()> {
             seed,
         } => predict(&checkpoint, &input, &output, &sampler, seed),
         Cmd::Bench(args) => bench(&args),
-        Cmd::BenchKernels => {
+        Cmd::BenchKernels { gemm: false } => {
             for line in mtdp::fast::kernels::speed::report() {
                 println!("{line}");
             }
+            Ok(())
+        }
+        Cmd::BenchKernels { gemm: true } => {
+            print!("{}", mtdp::engine::gemm::bench::report());
             Ok(())
         }
         Cmd::PlotLogs { panel, output } => {

@@ -44,6 +44,11 @@ impl GroupNorm {
     }
 
     /// `y` = GN(`x`), `x` and `y` (b, t, c).
+    ///
+    /// Every pass runs along the channels of a row (the rows are channel-last), so the loops
+    /// vectorize: per-channel sums over blocks of [`BLOCK`] rows in f32, folded into f64, give
+    /// the group means and then (two-pass) the variances; the normalization applies
+    /// per-channel copies of the group statistics.
     pub fn forward(
         &self,
         p: &[f32],
@@ -61,27 +66,40 @@ impl GroupNorm {
         tape.xhat.resize(b * t * c, 0.0);
         tape.rstd.resize(b * g, 0.0);
         let (w, bias) = (&p[self.w.clone()], &p[self.b.clone()]);
-        let mut mean = vec![0f64; g];
-        let mut var = vec![0f64; g];
+        let mut acc = vec![0f32; c];
+        let mut sum = vec![0f64; c];
+        let mut mean_c = vec![0f32; c];
+        let mut rstd_c = vec![0f32; c];
         for bi in 0..b {
             let xs = &x[bi * t * c..(bi + 1) * t * c];
-            mean.fill(0.0);
-            var.fill(0.0);
-            for row in xs.chunks_exact(c) {
-                for (gi, grp) in row.chunks_exact(cg).enumerate() {
-                    mean[gi] += grp.iter().map(|&v| v as f64).sum::<f64>();
-                }
+            channel_sums(xs, c, &mut acc, &mut sum, |a, x, _| *a += x, &mean_c);
+            let mean: Vec<f64> = sum
+                .chunks_exact(cg)
+                .map(|s| s.iter().sum::<f64>() / n)
+                .collect();
+            for (mc, &m) in mean_c.chunks_exact_mut(cg).zip(&mean) {
+                mc.fill(m as f32);
             }
-            mean.iter_mut().for_each(|m| *m /= n);
-            for row in xs.chunks_exact(c) {
-                for (gi, grp) in row.chunks_exact(cg).enumerate() {
-                    let m = mean[gi];
-                    var[gi] += grp.iter().map(|&v| (v as f64 - m).powi(2)).sum::<f64>();
-                }
-            }
+            channel_sums(
+                xs,
+                c,
+                &mut acc,
+                &mut sum,
+                |a, x, m| {
+                    let d = x - m;
+                    *a += d * d
+                },
+                &mean_c,
+            );
             let rs = &mut tape.rstd[bi * g..(bi + 1) * g];
-            for gi in 0..g {
-                rs[gi] = (1.0 / (var[gi] / n + self.eps as f64).sqrt()) as f32;
+            for ((r, s), rc) in rs
+                .iter_mut()
+                .zip(sum.chunks_exact(cg))
+                .zip(rstd_c.chunks_exact_mut(cg))
+            {
+                let var = s.iter().sum::<f64>() / n;
+                *r = (1.0 / (var + self.eps as f64).sqrt()) as f32;
+                rc.fill(*r);
             }
             let xh = &mut tape.xhat[bi * t * c..(bi + 1) * t * c];
             let ys = &mut y[bi * t * c..(bi + 1) * t * c];
@@ -90,11 +108,17 @@ impl GroupNorm {
                 .zip(xh.chunks_exact_mut(c))
                 .zip(ys.chunks_exact_mut(c))
             {
-                for ch in 0..c {
-                    let gi = ch / cg;
-                    let h = ((row[ch] as f64 - mean[gi]) as f32) * rs[gi];
-                    hrow[ch] = h;
-                    yrow[ch] = h * w[ch] + bias[ch];
+                for (((((&x, h), y), &m), &r), (&w, &bb)) in row
+                    .iter()
+                    .zip(hrow.iter_mut())
+                    .zip(yrow.iter_mut())
+                    .zip(&mean_c)
+                    .zip(&rstd_c)
+                    .zip(w.iter().zip(bias))
+                {
+                    let v = (x - m) * r;
+                    *h = v;
+                    *y = v * w + bb;
                 }
             }
         }
@@ -116,55 +140,103 @@ impl GroupNorm {
         let n = (t * cg) as f32;
         let w = &p[self.w.clone()];
         {
-            let gw = &mut g[self.w.clone()];
+            let (gw, gb) = {
+                let (lo, hi) = (self.w.clone(), self.b.clone());
+                // the weight and bias ranges are disjoint (Layout hands out each tensor once)
+                if lo.end <= hi.start {
+                    let (a, rest) = g.split_at_mut(hi.start);
+                    (&mut a[lo], &mut rest[..hi.len()])
+                } else {
+                    let (a, rest) = g.split_at_mut(lo.start);
+                    let gb = &mut a[hi];
+                    (&mut rest[..lo.len()], gb)
+                }
+            };
             for (dyr, xh) in dy[..b * t * c]
                 .chunks_exact(c)
                 .zip(tape.xhat.chunks_exact(c))
             {
-                for ch in 0..c {
-                    gw[ch] += dyr[ch] * xh[ch];
+                for (((gw, gb), &d), &h) in gw.iter_mut().zip(gb.iter_mut()).zip(dyr).zip(xh) {
+                    *gw += d * h;
+                    *gb += d;
                 }
             }
         }
-        {
-            let gb = &mut g[self.b.clone()];
-            for dyr in dy[..b * t * c].chunks_exact(c) {
-                gb.iter_mut().zip(dyr).for_each(|(g, d)| *g += d);
-            }
-        }
-        let mut m1 = vec![0f32; gs];
-        let mut m2 = vec![0f32; gs];
+        // per channel: sum of dy * w and of dy * w * xhat over the sample's rows
+        let mut s1 = vec![0f32; c];
+        let mut s2 = vec![0f32; c];
+        let mut m1c = vec![0f32; c];
+        let mut m2c = vec![0f32; c];
+        let mut rsc = vec![0f32; c];
         for bi in 0..b {
             let r = bi * t * c..(bi + 1) * t * c;
             let (dys, xh) = (&dy[r.clone()], &tape.xhat[r.clone()]);
-            m1.fill(0.0);
-            m2.fill(0.0);
+            s1.fill(0.0);
+            s2.fill(0.0);
             for (dyr, hr) in dys.chunks_exact(c).zip(xh.chunks_exact(c)) {
-                for ch in 0..c {
-                    let d = dyr[ch] * w[ch];
-                    m1[ch / cg] += d;
-                    m2[ch / cg] += d * hr[ch];
+                for ((((a1, a2), &d), &h), &w) in
+                    s1.iter_mut().zip(s2.iter_mut()).zip(dyr).zip(hr).zip(w)
+                {
+                    let d = d * w;
+                    *a1 += d;
+                    *a2 += d * h;
                 }
             }
-            m1.iter_mut().for_each(|v| *v /= n);
-            m2.iter_mut().for_each(|v| *v /= n);
             let rs = &tape.rstd[bi * gs..(bi + 1) * gs];
+            for (gi, &r) in rs.iter().enumerate() {
+                let ch = gi * cg..(gi + 1) * cg;
+                let m1 = s1[ch.clone()].iter().sum::<f32>() / n;
+                let m2 = s2[ch.clone()].iter().sum::<f32>() / n;
+                m1c[ch.clone()].fill(m1);
+                m2c[ch.clone()].fill(m2);
+                rsc[ch].fill(r);
+            }
             let dxs = &mut dx[r];
             for ((dyr, hr), dxr) in dys
                 .chunks_exact(c)
                 .zip(xh.chunks_exact(c))
                 .zip(dxs.chunks_exact_mut(c))
             {
-                for ch in 0..c {
-                    let gi = ch / cg;
-                    let v = rs[gi] * (dyr[ch] * w[ch] - m1[gi] - hr[ch] * m2[gi]);
-                    if acc {
-                        dxr[ch] += v;
-                    } else {
-                        dxr[ch] = v;
-                    }
+                let vals = dyr
+                    .iter()
+                    .zip(hr)
+                    .zip(w)
+                    .zip(m1c.iter().zip(&m2c))
+                    .zip(&rsc)
+                    .map(|((((&d, &h), &w), (&m1, &m2)), &r)| r * (d * w - m1 - h * m2));
+                if acc {
+                    dxr.iter_mut().zip(vals).for_each(|(o, v)| *o += v);
+                } else {
+                    dxr.iter_mut().zip(vals).for_each(|(o, v)| *o = v);
                 }
             }
+        }
+    }
+}
+
+/// Rows of f32 partial sums per channel before they are folded into f64.
+const BLOCK: usize = 64;
+
+/// `sum[ch]` = the sum over the rows of `xs` (rows of `c` channels) of `f(x, m[ch])`, added
+/// up in f32 over blocks of [`BLOCK`] rows (`acc`, `c` values) and in f64 across blocks.
+fn channel_sums(
+    xs: &[f32],
+    c: usize,
+    acc: &mut [f32],
+    sum: &mut [f64],
+    f: impl Fn(&mut f32, f32, f32),
+    m: &[f32],
+) {
+    sum.fill(0.0);
+    for block in xs.chunks(BLOCK * c) {
+        acc.fill(0.0);
+        for row in block.chunks_exact(c) {
+            for ((a, &x), &m) in acc.iter_mut().zip(row).zip(m) {
+                f(a, x, m);
+            }
+        }
+        for (s, &a) in sum.iter_mut().zip(acc.iter()) {
+            *s += a as f64;
         }
     }
 }

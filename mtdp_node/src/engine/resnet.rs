@@ -34,11 +34,10 @@ fn relu(x: &mut [f32]) {
 
 /// `d *= (y > 0)`: the ReLU's backward given its output `y`.
 fn relu_backward(d: &mut [f32], y: &[f32]) {
-    d.iter_mut().zip(y).for_each(|(d, &y)| {
-        if y <= 0.0 {
-            *d = 0.0
-        }
-    });
+    // a select, not a branch, so that the loop vectorizes
+    d.iter_mut()
+        .zip(y)
+        .for_each(|(d, &y)| *d = if y > 0.0 { *d } else { 0.0 });
 }
 
 /// torchvision's BasicBlock: conv-GN-ReLU-conv-GN plus the identity (or a 1x1 conv + GN
