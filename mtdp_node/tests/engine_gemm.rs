@@ -201,6 +201,12 @@ fn every_path_matches_the_f64_reference() {
                 }
             }
         }
+        // K past two bf16 passes of 512, with a short last one: the passes after the first
+        // add into C whether or not the call accumulates
+        for accumulate in [false, true] {
+            seed += 3;
+            check(&paths, &case(ta, tb, 40, 70, 1500, 2, accumulate, 7), seed);
+        }
         // larger ones (several K chunks and A blocks), and the degenerate edges
         for (m, n, k, pad) in [
             (300, 200, 700, 3),

@@ -84,13 +84,53 @@ unsafe fn bf16_block<const NP: usize>(
     }
 }
 
-/// `C (+)= op(A) op(B)` with bf16 inputs on `vdpbf16ps`.
+/// K values per pass of the bf16 path over a long K (weight gradients, whose K is the batch's
+/// rows: 14,112 for the first stage of ResNet-18 at 84x84, batch 32): 16 pair tiles per
+/// column panel, so the packed `B` of one pass (`n / 16` panels of 16 KiB) stays in L2 while
+/// every row block of `A` sweeps it, instead of streaming all of `B` from memory once per
+/// 8-row block.
+const BF_KC: usize = 512;
+
+/// `C (+)= op(A) op(B)` with bf16 inputs on `vdpbf16ps`; K longer than `2 BF_KC` in passes of
+/// [`BF_KC`], each adding into `C` (sums in f32 as without the passes, in another order).
 ///
 /// # Safety
 /// The CPU has AVX-512F and AVX-512 BF16; the slices hold the operands of `s` as checked by
 /// `gemm`; `s.m, s.n, s.k >= 1`.
 #[target_feature(enable = "avx512f,avx512bf16")]
 pub(super) unsafe fn gemm_bf16(s: &Shape, a: &[f32], b: &[f32], c: &mut [f32]) {
+    if s.k <= 2 * BF_KC {
+        // SAFETY: the contract of this function.
+        return unsafe { gemm_bf16_pass(s, a, b, c) };
+    }
+    for p0 in (0..s.k).step_by(BF_KC) {
+        let part = Shape {
+            k: (s.k - p0).min(BF_KC),
+            accumulate: s.accumulate || p0 > 0,
+            ..*s
+        };
+        // K value p0 of op(A) / op(B) as the first of the pass's operands
+        let a_at = match s.ta {
+            Trans::N => p0,
+            Trans::T => p0 * s.lda,
+        };
+        let b_at = match s.tb {
+            Trans::N => p0 * s.ldb,
+            Trans::T => p0,
+        };
+        // SAFETY: the features are present by the contract; op(A) from K value p0 holds
+        // `part`'s m x k' operand with the same stride inside `a[a_at..]` (p0 + k' <= k, which
+        // `gemm` checked `a` holds), likewise op(B) in `b[b_at..]`; m, n, k' >= 1.
+        unsafe { gemm_bf16_pass(&part, &a[a_at..], &b[b_at..], c) };
+    }
+}
+
+/// One pass of [`gemm_bf16`] over all of `s.k`.
+///
+/// # Safety
+/// As for [`gemm_bf16`].
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn gemm_bf16_pass(s: &Shape, a: &[f32], b: &[f32], c: &mut [f32]) {
     let (m, n) = (s.m, s.n);
     let (kt, mt_all, nt_all) = (s.k.div_ceil(32), m.div_ceil(16), n.div_ceil(16));
     with_scratch(|sa, sb| {

@@ -46,6 +46,8 @@ pub const SHAPES: &[Case] = &[
     case("fwd 4096x1024x256", Trans::N, Trans::T, 4096, 1024, 256),
     case("dX 1024x128x384", Trans::N, Trans::N, 1024, 128, 384),
     case("dW 384x128x1024", Trans::T, Trans::N, 384, 128, 1024),
+    // a convolution's weight gradient: dy^T (64 channels x rows) . im2col (rows x 3*3*64)
+    case("conv dW 64x576x14112", Trans::T, Trans::N, 64, 576, 14112),
     case("small 64x768x128", Trans::N, Trans::T, 64, 768, 128),
     case("attn 16x16x32", Trans::N, Trans::T, 16, 16, 32),
     // operands and result in L2 together: the kernels with little memory traffic
