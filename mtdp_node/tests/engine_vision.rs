@@ -104,16 +104,14 @@ fn check(name: &str, spec: &ObsSpec, n: usize, seed: u64) {
         p[s.range.clone()].copy_from_slice(&values(vars[&s.name].as_tensor()));
     }
     let pixels: Vec<Vec<f32>> = images.iter().map(nhwc).collect();
-    let batches: Vec<CameraBatch> = pixels
+    let batches = camera_batches(&pixels, &spec.cameras);
+    let (want_out, dcond, low) = (values(&out), values(&r), values(&low));
+    // candle's gradient of every slot, in layout order
+    let want: Vec<Vec<f32>> = layout
+        .slots()
         .iter()
-        .zip(&spec.cameras)
-        .map(|(px, c)| CameraBatch {
-            pixels: px,
-            h: c.height,
-            w: c.width,
-        })
+        .map(|s| values(grads.get(vars[&s.name].as_tensor()).unwrap()))
         .collect();
-    let (want_out, dcond) = (values(&out), values(&r));
     // the sensitivity: how far the exact path's gradients move with weights and pixels off by
     // a bf16 step, the largest over three draws (one draw underestimates it)
     let mut sensitivity = vec![0f32; layout.slots().len()];
@@ -130,24 +128,15 @@ fn check(name: &str, spec: &ObsSpec, n: usize, seed: u64) {
         pp.iter_mut().for_each(&mut jitter);
         let mut px = pixels.clone();
         px.iter_mut().flatten().for_each(&mut jitter);
-        let cams: Vec<CameraBatch> = px
-            .iter()
-            .zip(&spec.cameras)
-            .map(|(px, c)| CameraBatch {
-                pixels: px,
-                h: c.height,
-                w: c.width,
-            })
-            .collect();
+        let cams = camera_batches(&px, &spec.cameras);
         let isa = Isa::best(Precision::F32).unwrap_or(Isa::Portable);
         let (mut tape, mut cond) = (VisionTape::default(), vec![]);
         let mut g = vec![0f32; layout.len()];
-        net.forward(isa, &pp, &cams, &values(&low), n, &mut cond, &mut tape)
+        net.forward(isa, &pp, &cams, &low, n, &mut cond, &mut tape)
             .unwrap();
         net.backward(isa, &pp, &dcond, &mut g, &mut tape).unwrap();
-        for (s, sens) in layout.slots().iter().zip(sensitivity.iter_mut()) {
-            let want = values(grads.get(vars[&s.name].as_tensor()).unwrap());
-            *sens = sens.max(rel(&g[s.range.clone()], &want));
+        for ((s, want), sens) in layout.slots().iter().zip(&want).zip(&mut sensitivity) {
+            *sens = sens.max(rel(&g[s.range.clone()], want));
         }
     }
     let mut ran = vec![];
@@ -162,7 +151,7 @@ fn check(name: &str, spec: &ObsSpec, n: usize, seed: u64) {
         // twice: the second pass reuses the tape's buffers and must give the same result
         for _ in 0..2 {
             g.iter_mut().for_each(|v| *v = 0.0);
-            net.forward(isa, &p, &batches, &values(&low), n, &mut cond, &mut tape)
+            net.forward(isa, &p, &batches, &low, n, &mut cond, &mut tape)
                 .unwrap();
             net.backward(isa, &p, &dcond, &mut g, &mut tape).unwrap();
         }
@@ -173,9 +162,8 @@ fn check(name: &str, spec: &ObsSpec, n: usize, seed: u64) {
             isa.name()
         );
         let mut worst = (0f32, String::new());
-        for (s, &sens) in layout.slots().iter().zip(&sensitivity) {
-            let want = values(grads.get(vars[&s.name].as_tensor()).unwrap());
-            let e = rel(&g[s.range.clone()], &want);
+        for ((s, want), &sens) in layout.slots().iter().zip(&want).zip(&sensitivity) {
+            let e = rel(&g[s.range.clone()], want);
             let tol = match isa.precision() {
                 Precision::F32 => tol,
                 Precision::Bf16 => tol.max(BF16_FACTOR * sens),
@@ -199,6 +187,19 @@ fn check(name: &str, spec: &ObsSpec, n: usize, seed: u64) {
         ));
     }
     eprintln!("{name}: {}", ran.join("; "));
+}
+
+/// One camera batch per camera of `cams` over its channel-last pixels.
+fn camera_batches<'a>(pixels: &'a [Vec<f32>], cams: &[CameraSpec]) -> Vec<CameraBatch<'a>> {
+    pixels
+        .iter()
+        .zip(cams)
+        .map(|(px, c)| CameraBatch {
+            pixels: px,
+            h: c.height,
+            w: c.width,
+        })
+        .collect()
 }
 
 #[test]

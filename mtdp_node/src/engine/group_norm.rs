@@ -4,6 +4,7 @@
 
 use std::ops::Range;
 
+use super::ops;
 use super::params::Layout;
 use crate::{Error, Result};
 
@@ -73,12 +74,8 @@ impl GroupNorm {
         for bi in 0..b {
             let xs = &x[bi * t * c..(bi + 1) * t * c];
             channel_sums(xs, c, &mut acc, &mut sum, |a, x, _| *a += x, &mean_c);
-            let mean: Vec<f64> = sum
-                .chunks_exact(cg)
-                .map(|s| s.iter().sum::<f64>() / n)
-                .collect();
-            for (mc, &m) in mean_c.chunks_exact_mut(cg).zip(&mean) {
-                mc.fill(m as f32);
+            for (mc, s) in mean_c.chunks_exact_mut(cg).zip(sum.chunks_exact(cg)) {
+                mc.fill((s.iter().sum::<f64>() / n) as f32);
             }
             channel_sums(
                 xs,
@@ -139,29 +136,8 @@ impl GroupNorm {
         let (b, t) = (tape.b, tape.t);
         let n = (t * cg) as f32;
         let w = &p[self.w.clone()];
-        {
-            let (gw, gb) = {
-                let (lo, hi) = (self.w.clone(), self.b.clone());
-                // the weight and bias ranges are disjoint (Layout hands out each tensor once)
-                if lo.end <= hi.start {
-                    let (a, rest) = g.split_at_mut(hi.start);
-                    (&mut a[lo], &mut rest[..hi.len()])
-                } else {
-                    let (a, rest) = g.split_at_mut(lo.start);
-                    let gb = &mut a[hi];
-                    (&mut rest[..lo.len()], gb)
-                }
-            };
-            for (dyr, xh) in dy[..b * t * c]
-                .chunks_exact(c)
-                .zip(tape.xhat.chunks_exact(c))
-            {
-                for (((gw, gb), &d), &h) in gw.iter_mut().zip(gb.iter_mut()).zip(dyr).zip(xh) {
-                    *gw += d * h;
-                    *gb += d;
-                }
-            }
-        }
+        let (gw, gb) = ops::split_two(g, self.w.clone(), self.b.clone());
+        ops::norm_affine_grads(c, &dy[..b * t * c], &tape.xhat[..b * t * c], gw, gb);
         // per channel: sum of dy * w and of dy * w * xhat over the sample's rows
         let mut s1 = vec![0f32; c];
         let mut s2 = vec![0f32; c];

@@ -228,7 +228,11 @@ impl Norm {
 }
 
 /// Two disjoint ranges of `g`, mutably.
-fn split_two(g: &mut [f32], a: Range<usize>, b: Range<usize>) -> (&mut [f32], &mut [f32]) {
+pub(crate) fn split_two(
+    g: &mut [f32],
+    a: Range<usize>,
+    b: Range<usize>,
+) -> (&mut [f32], &mut [f32]) {
     if a.start < b.start {
         let (lo, hi) = g.split_at_mut(b.start);
         (&mut lo[a], &mut hi[..b.len()])
