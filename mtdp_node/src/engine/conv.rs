@@ -6,10 +6,14 @@
 //! `k` consecutive time steps is `k * c` contiguous values: the im2col matrix is built from
 //! row copies, and the weights are repacked once per step into the matching `(out, k, in)`
 //! order (PyTorch stores `(out, in, k)`; transposed convolutions `(in, out, k)`). The GEMMs and
-//! the bias are [`super::im2col`]'s.
+//! the bias are [`super::im2col`]'s. As in [`super::conv2d`], where the GEMM can read the
+//! im2col matrix from the input ([`Im2col::implicit`]) the forward and the weight gradient
+//! do so (the tape keeps the input), and a stride-1 convolution's input gradient is the
+//! implicit convolution of the output gradient with the flipped weights.
 
 use std::ops::Range;
 
+use super::gemm::conv::{self as implicit, Im2col};
 use super::gemm::Isa;
 use super::im2col::{self, Shape};
 use super::params::Layout;
@@ -39,7 +43,9 @@ pub struct Conv {
 /// weights (rows of the GEMM's `B^T`).
 #[derive(Clone, Debug, Default)]
 pub struct ConvTape {
+    /// The im2col matrix, or the input itself when `implicit`.
     col: Vec<f32>,
+    implicit: bool,
     w: Vec<f32>,
     /// The GEMM's output before the scatter (transposed convolutions).
     z: Vec<f32>,
@@ -241,7 +247,14 @@ impl Conv {
         let co = self.c_out;
         tape.b = b;
         tape.t = t;
-        self.im2col(x, b, t, &mut tape.col);
+        let geom = self.geometry(b, t);
+        tape.implicit = geom.implicit(isa);
+        if tape.implicit {
+            tape.col.clear();
+            tape.col.extend_from_slice(&x[..geom.input_len()]);
+        } else {
+            self.im2col(x, b, t, &mut tape.col);
+        }
         self.repack(p, &mut tape.w);
         let to = self.t_out(t);
         let bias = self.b.as_ref().map(|r| &p[r.clone()]);
@@ -253,7 +266,19 @@ impl Conv {
                 &mut tape.z
             }
         };
-        im2col::forward(isa, sh, &tape.col, &tape.w, &mut out[..rows * n]);
+        if tape.implicit {
+            implicit::col_times_wt(
+                isa,
+                &geom,
+                &tape.col,
+                &tape.w,
+                n,
+                &mut out[..rows * n],
+                false,
+            );
+        } else {
+            im2col::forward(isa, sh, &tape.col, &tape.w, &mut out[..rows * n]);
+        }
         if let Kind::Up2 = self.kind {
             let wins = t + 1;
             for bi in 0..b {
@@ -311,9 +336,30 @@ impl Conv {
                 &s.dz
             }
         };
-        let dcol = dx.is_some().then_some(&mut s.dcol);
-        im2col::backward(isa, sh, dz, (&tape.col, &tape.w), &mut s.dw, dcol);
-        self.unpack_add(&s.dw, g);
+        if !tape.implicit {
+            let dcol = dx.is_some().then_some(&mut s.dcol);
+            im2col::backward(isa, sh, dz, (&tape.col, &tape.w), &mut s.dw, dcol);
+            self.unpack_add(&s.dw, g);
+        } else {
+            s.dw.resize(n * sh.cw, 0.0);
+            let geom = self.geometry(b, t);
+            implicit::dyt_times_col(isa, &geom, dz, n, &tape.col, &mut s.dw, false);
+            self.unpack_add(&s.dw, g);
+            if let Some(dx) = dx {
+                let dx = &mut dx[..b * t * self.c_in];
+                if let Some(back) = self.transposed(b, t).filter(|g| g.implicit(isa)) {
+                    im2col::flip_transpose(&tape.w, (co, self.c_in, self.k), &mut s.dw);
+                    implicit::col_times_wt(isa, &back, dz, &s.dw, self.c_in, dx, acc_dx);
+                    return;
+                }
+                im2col::col_grad(isa, sh, dz, &tape.w, &mut s.dcol);
+                if !acc_dx {
+                    dx.fill(0.0);
+                }
+                self.col2im(&s.dcol, b, t, dx);
+            }
+            return;
+        }
         if let Some(dx) = dx {
             let dx = &mut dx[..b * t * self.c_in];
             if !acc_dx {
@@ -321,6 +367,50 @@ impl Conv {
             }
             self.col2im(&s.dcol, b, t, dx);
         }
+    }
+
+    /// The im2col matrix of `b` samples of length `t` as a 1-pixel-high image: a row per
+    /// output step (per window of a transposed convolution).
+    fn geometry(&self, b: usize, t: usize) -> Im2col {
+        let (kw, stride, pad_w) = match self.kind {
+            Kind::Forward { stride, pad } => (self.k, stride, pad),
+            Kind::Up2 => (2, 1, 1),
+        };
+        Im2col {
+            n: b,
+            h: 1,
+            w: t,
+            c: self.c_in,
+            kh: 1,
+            kw,
+            stride,
+            pad_h: 0,
+            pad_w,
+        }
+    }
+
+    /// For a stride-1 convolution, the im2col matrix of its output (`b` samples of input
+    /// length `t`) whose product with the weights of [`im2col::flip_transpose`] is the input
+    /// gradient.
+    fn transposed(&self, b: usize, t: usize) -> Option<Im2col> {
+        let Kind::Forward { stride: 1, pad } = self.kind else {
+            return None;
+        };
+        if pad >= self.k {
+            return None;
+        }
+        let g = Im2col {
+            n: b,
+            h: 1,
+            w: self.t_out(t),
+            c: self.c_out,
+            kh: 1,
+            kw: self.k,
+            stride: 1,
+            pad_h: 0,
+            pad_w: self.k - 1 - pad,
+        };
+        (g.out_size() == (1, t)).then_some(g)
     }
 
     /// The GEMM of one forward over `b` samples of length `t`.

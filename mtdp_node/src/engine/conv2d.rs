@@ -4,10 +4,14 @@
 //! Activations are channel-last, `(n, h, w, c)` row-major (a row of `c` values per pixel), so
 //! one tap of a window is `c` contiguous values and the im2col matrix is built from row copies
 //! (a whole kernel row at a time where the stride is 1); the GEMMs, the weight repacking and
-//! the bias are [`super::im2col`]'s.
+//! the bias are [`super::im2col`]'s. Where the GEMM can read the im2col matrix from the
+//! images as it packs them ([`Im2col::implicit`]: the bf16 path on AVX-512 BF16, channels a
+//! multiple of 16), the forward and the weight gradient do so, and the tape keeps a copy of
+//! the input (a ninth of the matrix for 3 x 3) instead of the matrix.
 
 use std::ops::Range;
 
+use super::gemm::conv::{self as implicit, Im2col};
 use super::gemm::Isa;
 use super::im2col::{self, Shape};
 use super::params::Layout;
@@ -27,11 +31,12 @@ pub struct Conv2d {
     frozen: bool,
 }
 
-/// What the forward keeps for the backward: the im2col matrix, the repacked weights and the
-/// input size.
+/// What the forward keeps for the backward: the im2col matrix (or, when `implicit`, the
+/// input itself), the repacked weights and the input size.
 #[derive(Clone, Debug, Default)]
 pub struct Conv2dTape {
     col: Vec<f32>,
+    implicit: bool,
     w: Vec<f32>,
     n: usize,
     h: usize,
@@ -198,12 +203,23 @@ impl Conv2d {
     ) {
         let sh = self.shape(n, h, w);
         (tape.n, tape.h, tape.wd) = (n, h, w);
-        self.im2col(x, n, h, w, &mut tape.col);
+        let g = self.geometry(n, h, w);
+        tape.implicit = g.implicit(isa);
+        if tape.implicit {
+            tape.col.clear();
+            tape.col.extend_from_slice(&x[..g.input_len()]);
+        } else {
+            self.im2col(x, n, h, w, &mut tape.col);
+        }
         if !(self.frozen && tape.w.len() == sh.n * sh.cw) {
             im2col::repack(&p[self.w.clone()], self.dims(), &mut tape.w);
         }
         let y = &mut y[..sh.rows * sh.n];
-        im2col::forward(isa, sh, &tape.col, &tape.w, y);
+        if tape.implicit {
+            implicit::col_times_wt(isa, &g, &tape.col, &tape.w, sh.n, y, false);
+        } else {
+            im2col::forward(isa, sh, &tape.col, &tape.w, y);
+        }
         if let Some(b) = &self.b {
             im2col::add_bias(y, &p[b.clone()]);
         }
@@ -228,15 +244,73 @@ impl Conv2d {
         if let Some(b) = &self.b {
             im2col::bias_grad(dy, &mut g[b.clone()]);
         }
-        let dcol = dx.is_some().then_some(&mut s.dcol);
-        im2col::backward(isa, sh, dy, (&tape.col, &tape.w), &mut s.dw, dcol);
+        if !tape.implicit {
+            let dcol = dx.is_some().then_some(&mut s.dcol);
+            im2col::backward(isa, sh, dy, (&tape.col, &tape.w), &mut s.dw, dcol);
+            im2col::unpack_add(&s.dw, self.dims(), &mut g[self.w.clone()]);
+            if let Some(dx) = dx {
+                let dx = &mut dx[..n * h * w * self.c_in];
+                if !acc_dx {
+                    dx.fill(0.0);
+                }
+                self.col2im(&s.dcol, n, h, w, dx);
+            }
+            return;
+        }
+        let geom = self.geometry(n, h, w);
+        s.dw.resize(sh.n * sh.cw, 0.0);
+        implicit::dyt_times_col(isa, &geom, dy, sh.n, &tape.col, &mut s.dw, false);
         im2col::unpack_add(&s.dw, self.dims(), &mut g[self.w.clone()]);
-        if let Some(dx) = dx {
-            let dx = &mut dx[..n * h * w * self.c_in];
+        let Some(dx) = dx else { return };
+        let dx = &mut dx[..n * h * w * self.c_in];
+        if let Some(back) = self.transposed(n, h, w).filter(|b| b.implicit(isa)) {
+            // stride 1: dx is the convolution of dy with the kernel flipped and its input and
+            // output channels swapped, over `k - 1 - pad` zeros
+            im2col::flip_transpose(&tape.w, self.dims(), &mut s.dw);
+            implicit::col_times_wt(isa, &back, dy, &s.dw, self.c_in, dx, acc_dx);
+        } else {
+            im2col::col_grad(isa, sh, dy, &tape.w, &mut s.dcol);
             if !acc_dx {
                 dx.fill(0.0);
             }
             self.col2im(&s.dcol, n, h, w, dx);
+        }
+    }
+
+    /// For a stride-1 convolution, the im2col matrix of its output (`n` images of `h x w`
+    /// input) whose product with the weights of [`im2col::flip_transpose`] is the input gradient.
+    fn transposed(&self, n: usize, h: usize, w: usize) -> Option<Im2col> {
+        if self.stride != 1 || self.pad >= self.k {
+            return None;
+        }
+        let (ho, wo) = self.out_size(h, w);
+        let pad = self.k - 1 - self.pad;
+        let g = Im2col {
+            n,
+            h: ho,
+            w: wo,
+            c: self.c_out,
+            kh: self.k,
+            kw: self.k,
+            stride: 1,
+            pad_h: pad,
+            pad_w: pad,
+        };
+        (g.out_size() == (h, w)).then_some(g)
+    }
+
+    /// The im2col matrix of `n` images of `h x w`.
+    fn geometry(&self, n: usize, h: usize, w: usize) -> Im2col {
+        Im2col {
+            n,
+            h,
+            w,
+            c: self.c_in,
+            kh: self.k,
+            kw: self.k,
+            stride: self.stride,
+            pad_h: self.pad,
+            pad_w: self.pad,
         }
     }
 

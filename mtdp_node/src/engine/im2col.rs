@@ -35,6 +35,22 @@ pub(crate) fn unpack_add(dw: &[f32], (co, ci, taps): (usize, usize, usize), g: &
     }
 }
 
+/// The GEMM's weight rows `(c_out, taps, c_in)` as those of the transposed convolution,
+/// `(c_in, taps, c_out)` with the taps in reverse order: for stride 1, the input gradient is
+/// the convolution of the output gradient with these, over `taps - 1 - pad` zeros.
+pub(crate) fn flip_transpose(w: &[f32], (co, ci, taps): (usize, usize, usize), out: &mut Vec<f32>) {
+    out.resize(co * ci * taps, 0.0);
+    for o in 0..co {
+        for t in 0..taps {
+            let src = &w[(o * taps + t) * ci..(o * taps + t + 1) * ci];
+            let tf = taps - 1 - t;
+            for (i, &v) in src.iter().enumerate() {
+                out[(i * taps + tf) * co + o] = v;
+            }
+        }
+    }
+}
+
 /// Adds `bias` (one value per channel) to every row of `y`.
 pub(crate) fn add_bias(y: &mut [f32], bias: &[f32]) {
     for r in y.chunks_exact_mut(bias.len()) {
@@ -104,21 +120,26 @@ pub(crate) fn backward(
         false,
     );
     if let Some(dcol) = dcol {
-        dcol.resize(s.rows * s.cw, 0.0);
-        gemm(
-            isa,
-            Trans::N,
-            Trans::N,
-            s.rows,
-            s.cw,
-            s.n,
-            dy,
-            s.n,
-            w,
-            s.cw,
-            dcol,
-            s.cw,
-            false,
-        );
+        col_grad(isa, s, dy, w, dcol);
     }
+}
+
+/// The im2col gradient `dcol (rows, cw) = dy . w` (overwritten).
+pub(crate) fn col_grad(isa: Isa, s: Shape, dy: &[f32], w: &[f32], dcol: &mut Vec<f32>) {
+    dcol.resize(s.rows * s.cw, 0.0);
+    gemm(
+        isa,
+        Trans::N,
+        Trans::N,
+        s.rows,
+        s.cw,
+        s.n,
+        dy,
+        s.n,
+        w,
+        s.cw,
+        dcol,
+        s.cw,
+        false,
+    );
 }

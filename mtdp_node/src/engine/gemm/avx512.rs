@@ -2,7 +2,8 @@
 
 use std::arch::x86_64::*;
 
-use super::bf16::{mask16, pack_a_tile, pack_b, transpose16, TILE};
+use super::bf16::{mask16, pack_a_tile, pack_b, pack_col_a, pack_col_b, transpose16, TILE};
+use super::conv::Im2col;
 use super::{with_scratch, Shape, Trans};
 
 /// Rows of `C` per register block of the bf16 kernel (half a row tile of `A`).
@@ -84,12 +85,56 @@ unsafe fn bf16_block<const NP: usize>(
     }
 }
 
+/// Column panels of the next register block of the bf16 path with `left` panels to go:
+/// [`BF_NP`], but 2 + 2 for the last 4, since a one-panel block runs at about half the rate
+/// (eight broadcasts of `A` per panel load instead of per three).
+fn panels(left: usize) -> usize {
+    if left == 4 {
+        2
+    } else {
+        left.min(BF_NP)
+    }
+}
+
 /// K values per pass of the bf16 path over a long K (weight gradients, whose K is the batch's
 /// rows: 14,112 for the first stage of ResNet-18 at 84x84, batch 32): 16 pair tiles per
 /// column panel, so the packed `B` of one pass (`n / 16` panels of 16 KiB) stays in L2 while
 /// every row block of `A` sweeps it, instead of streaming all of `B` from memory once per
 /// 8-row block.
 const BF_KC: usize = 512;
+
+/// Where the bf16 path reads an operand from while it packs it.
+#[derive(Clone, Copy)]
+pub(super) enum Src<'a> {
+    /// A stored matrix holding the operand as the call's [`Shape`] describes it (its
+    /// transposition and row stride), from its first K value on.
+    Dense(&'a [f32]),
+    /// The im2col matrix of the images `x` ([`Im2col`]), from its K value `k0` on: as `A`,
+    /// its rows are the output positions and its columns the K values; as `B`, its rows are
+    /// the K values and its columns the `n` outputs.
+    Col {
+        g: &'a Im2col,
+        x: &'a [f32],
+        k0: usize,
+    },
+}
+
+impl<'a> Src<'a> {
+    /// The operand from K value `p0` on; `is_a` says which operand of `s` it is.
+    fn at_k(self, s: &Shape, p0: usize, is_a: bool) -> Self {
+        match self {
+            Src::Dense(x) => {
+                let (t, ld) = if is_a { (s.ta, s.lda) } else { (s.tb, s.ldb) };
+                let at = match (t, is_a) {
+                    (Trans::N, true) | (Trans::T, false) => p0,
+                    (Trans::T, true) | (Trans::N, false) => p0 * ld,
+                };
+                Src::Dense(&x[at..])
+            }
+            Src::Col { g, x, k0 } => Src::Col { g, x, k0: k0 + p0 },
+        }
+    }
+}
 
 /// `C (+)= op(A) op(B)` with bf16 inputs on `vdpbf16ps`; K longer than `2 BF_KC` in passes of
 /// [`BF_KC`], each adding into `C` (sums in f32 as without the passes, in another order).
@@ -99,6 +144,19 @@ const BF_KC: usize = 512;
 /// `gemm`; `s.m, s.n, s.k >= 1`.
 #[target_feature(enable = "avx512f,avx512bf16")]
 pub(super) unsafe fn gemm_bf16(s: &Shape, a: &[f32], b: &[f32], c: &mut [f32]) {
+    // SAFETY: the contract of this function.
+    unsafe { gemm_bf16_src(s, Src::Dense(a), Src::Dense(b), c) }
+}
+
+/// [`gemm_bf16`] with either operand read from a [`Src`].
+///
+/// # Safety
+/// The CPU has AVX-512F and AVX-512 BF16; `c` holds `C` of `s`; a dense operand holds its
+/// operand of `s` as `gemm` checks it; an im2col operand has images that hold its geometry,
+/// `c` a multiple of 16, and the geometry's width as its K (for `A`, with `s.m` at most its
+/// rows) or as `s.n` (for `B`, with its rows as K); `s.m, s.n, s.k >= 1`.
+#[target_feature(enable = "avx512f,avx512bf16")]
+pub(super) unsafe fn gemm_bf16_src(s: &Shape, a: Src, b: Src, c: &mut [f32]) {
     if s.k <= 2 * BF_KC {
         // SAFETY: the contract of this function.
         return unsafe { gemm_bf16_pass(s, a, b, c) };
@@ -109,28 +167,19 @@ pub(super) unsafe fn gemm_bf16(s: &Shape, a: &[f32], b: &[f32], c: &mut [f32]) {
             accumulate: s.accumulate || p0 > 0,
             ..*s
         };
-        // K value p0 of op(A) / op(B) as the first of the pass's operands
-        let a_at = match s.ta {
-            Trans::N => p0,
-            Trans::T => p0 * s.lda,
-        };
-        let b_at = match s.tb {
-            Trans::N => p0 * s.ldb,
-            Trans::T => p0,
-        };
-        // SAFETY: the features are present by the contract; op(A) from K value p0 holds
-        // `part`'s m x k' operand with the same stride inside `a[a_at..]` (p0 + k' <= k, which
-        // `gemm` checked `a` holds), likewise op(B) in `b[b_at..]`; m, n, k' >= 1.
-        unsafe { gemm_bf16_pass(&part, &a[a_at..], &b[b_at..], c) };
+        // SAFETY: the features are present by the contract; from K value p0 the operands
+        // hold `part`'s (p0 + k' <= k, with the same strides; an im2col operand's K offset
+        // stays a multiple of 16 as BF_KC is); m, n, k' >= 1.
+        unsafe { gemm_bf16_pass(&part, a.at_k(s, p0, true), b.at_k(s, p0, false), c) };
     }
 }
 
-/// One pass of [`gemm_bf16`] over all of `s.k`.
+/// One pass of [`gemm_bf16_src`] over all of `s.k`.
 ///
 /// # Safety
-/// As for [`gemm_bf16`].
+/// As for [`gemm_bf16_src`].
 #[target_feature(enable = "avx512f,avx512bf16")]
-unsafe fn gemm_bf16_pass(s: &Shape, a: &[f32], b: &[f32], c: &mut [f32]) {
+unsafe fn gemm_bf16_pass(s: &Shape, a: Src, b: Src, c: &mut [f32]) {
     let (m, n) = (s.m, s.n);
     let (kt, mt_all, nt_all) = (s.k.div_ceil(32), m.div_ceil(16), n.div_ceil(16));
     with_scratch(|sa, sb| {
@@ -138,12 +187,23 @@ unsafe fn gemm_bf16_pass(s: &Shape, a: &[f32], b: &[f32], c: &mut [f32]) {
         let ap = sa.get(kt * TILE * 2).cast::<u16>();
         let cp = c.as_mut_ptr();
         // SAFETY: the features are present by the contract, `b` holds op(B), `bp` has room
-        // for all of its pair tiles.
-        unsafe { pack_b(s, b, 0, bp) };
+        // for all of its pair tiles (an im2col `B` has n = its width, a multiple of 16).
+        unsafe {
+            match b {
+                Src::Dense(b) => pack_b(s, b, 0, bp),
+                Src::Col { g, x, k0 } => pack_col_b(g, x, (k0, s.k), bp),
+            }
+        }
         for ib in 0..mt_all {
-            for kb in 0..kt {
-                // SAFETY: as above; 16 ib < m, 32 kb < k; `ap` has room for kt tiles.
-                unsafe { pack_a_tile(s, a, 16 * ib, 32 * kb, ap.add(kb * TILE)) };
+            match a {
+                Src::Dense(a) => {
+                    for kb in 0..kt {
+                        // SAFETY: as above; 16 ib < m, 32 kb < k; `ap` has room for kt tiles.
+                        unsafe { pack_a_tile(s, a, 16 * ib, 32 * kb, ap.add(kb * TILE)) };
+                    }
+                }
+                // SAFETY: as above; 16 ib < m <= the matrix's rows, k0 + k <= its width.
+                Src::Col { g, x, k0 } => unsafe { pack_col_a(g, x, m, 16 * ib, (k0, s.k), ap) },
             }
             for half in 0..2 {
                 let i0 = 16 * ib + BF_MR * half;
@@ -152,8 +212,9 @@ unsafe fn gemm_bf16_pass(s: &Shape, a: &[f32], b: &[f32], c: &mut [f32]) {
                 }
                 let rows = (m - i0).min(BF_MR);
                 let at = ap.wrapping_add(32 * BF_MR * half);
-                for jb in (0..nt_all).step_by(BF_NP) {
-                    let np = (nt_all - jb).min(BF_NP);
+                let mut jb = 0;
+                while jb < nt_all {
+                    let np = panels(nt_all - jb);
                     let cols = (n - 16 * jb).min(16 * np);
                     let bt = bp.wrapping_add(jb * kt * TILE);
                     // SAFETY: rows i0 .. i0 + rows < m and columns 16 jb .. + cols <= n are
@@ -166,6 +227,7 @@ unsafe fn gemm_bf16_pass(s: &Shape, a: &[f32], b: &[f32], c: &mut [f32]) {
                             _ => bf16_block::<1>(at, bt, kt, cb, s.ldc, rows, cols, s.accumulate),
                         }
                     }
+                    jb += np;
                 }
             }
         }

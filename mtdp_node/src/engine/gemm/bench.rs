@@ -6,6 +6,7 @@
 use std::fmt::Write as _;
 use std::time::{Duration, Instant};
 
+use super::conv::Im2col;
 use super::{gemm, Isa, Trans};
 
 /// One timed GEMM shape.
@@ -90,17 +91,22 @@ pub fn time_case(isa: Isa, case: &Case, budget: Duration) -> f64 {
         Trans::N => case.n,
         Trans::T => case.k,
     };
-    let run = |c: &mut [f32]| {
+    let run = || {
         let (m, n, k) = (case.m, case.n, case.k);
         gemm(
-            isa, case.ta, case.tb, m, n, k, &a, lda, &b, ldb, c, n, false,
+            isa, case.ta, case.tb, m, n, k, &a, lda, &b, ldb, &mut c, n, false,
         );
     };
+    case.flops() / best_seconds(budget, run) / 1e9
+}
+
+/// The best of repeated timings of `run` (of this thread's CPU time, about 2 ms per timing)
+/// within about `budget` of wall time.
+fn best_seconds(budget: Duration, mut run: impl FnMut()) -> f64 {
     let origin = Instant::now();
-    run(&mut c);
-    // calls per timing: about 2 ms each
+    run();
     let t = thread_seconds(origin);
-    run(&mut c);
+    run();
     let once = (thread_seconds(origin) - t).max(1e-7);
     let reps = ((2e-3 / once) as usize).clamp(1, 100_000);
     let mut best = f64::INFINITY;
@@ -108,12 +114,130 @@ pub fn time_case(isa: Isa, case: &Case, budget: Duration) -> f64 {
     while start.elapsed() < budget || best.is_infinite() {
         let t = thread_seconds(origin);
         for _ in 0..reps {
-            run(&mut c);
+            run();
         }
         best = best.min((thread_seconds(origin) - t) / reps as f64);
     }
-    std::hint::black_box(&c);
-    case.flops() / best / 1e9
+    best
+}
+
+/// The convolution timed by [`conv_report`]: a 3 x 3 convolution of the first stage of
+/// ResNet-18 on 84 x 84 images (21 x 21 x 64 maps), batch 32.
+pub const CONV: Im2col = Im2col {
+    n: 32,
+    h: 21,
+    w: 21,
+    c: 64,
+    kh: 3,
+    kw: 3,
+    stride: 1,
+    pad_h: 1,
+    pad_w: 1,
+};
+
+/// GFLOP/s of [`CONV`]'s forward and weight gradient on each path: with the im2col matrix
+/// built first (the forward's time includes building it; the weight gradient reads the
+/// built matrix), and as [`super::conv`] runs them (implicit where the path can).
+pub fn conv_report(per_case: Duration) -> String {
+    let g = CONV;
+    let (rows, cw, co) = (g.rows(), g.width(), g.c);
+    let flops = 2.0 * (rows * cw * co) as f64;
+    let x: Vec<f32> = (0..g.input_len())
+        .map(|i| ((i * 7 % 13) as f32 - 6.0) / 8.0)
+        .collect();
+    let w: Vec<f32> = (0..co * cw)
+        .map(|i| ((i * 5 % 11) as f32 - 5.0) / 8.0)
+        .collect();
+    let dy: Vec<f32> = (0..rows * co)
+        .map(|i| ((i * 3 % 7) as f32 - 3.0) / 4.0)
+        .collect();
+    let (mut col, mut y, mut dw) = (Vec::new(), vec![0f32; rows * co], vec![0f32; co * cw]);
+    g.fill(&x, &mut col);
+    let isas = Isa::available();
+    let mut s = String::new();
+    let _ = write!(s, "{:<34}", format!("conv 3x3 {rows}x{co}x{cw} GFLOP/s"));
+    for i in &isas {
+        let _ = write!(s, "{:>13}", i.name());
+    }
+    s.push('\n');
+    type Row<'a> = (
+        &'a str,
+        Box<dyn Fn(Isa, &mut Vec<f32>, &mut [f32], &mut [f32]) + 'a>,
+    );
+    let rows_: [Row; 4] = [
+        (
+            "forward, im2col built",
+            Box::new(|isa, col, y, _| {
+                g.fill(&x, col);
+                gemm(
+                    isa,
+                    Trans::N,
+                    Trans::T,
+                    rows,
+                    co,
+                    cw,
+                    col,
+                    cw,
+                    &w,
+                    cw,
+                    y,
+                    co,
+                    false,
+                );
+            }),
+        ),
+        (
+            "forward, as run",
+            Box::new(|isa, _, y, _| super::conv::col_times_wt(isa, &g, &x, &w, co, y, false)),
+        ),
+        (
+            "weight gradient, im2col built",
+            Box::new(|isa, col, _, dw| {
+                gemm(
+                    isa,
+                    Trans::T,
+                    Trans::N,
+                    co,
+                    cw,
+                    rows,
+                    &dy,
+                    co,
+                    col,
+                    cw,
+                    dw,
+                    cw,
+                    false,
+                );
+            }),
+        ),
+        (
+            "weight gradient, as run",
+            Box::new(|isa, _, _, dw| super::conv::dyt_times_col(isa, &g, &dy, co, &x, dw, false)),
+        ),
+    ];
+    for (name, f) in &rows_ {
+        let _ = write!(s, "{name:<34}");
+        for &isa in &isas {
+            let t = best_seconds(per_case, || f(isa, &mut col, &mut y, &mut dw));
+            let _ = write!(s, "{:>13.1}", flops / t / 1e9);
+        }
+        s.push('\n');
+    }
+    let implicit: Vec<&str> = isas
+        .iter()
+        .filter(|&&i| g.implicit(i))
+        .map(|i| i.name())
+        .collect();
+    let _ = writeln!(
+        s,
+        "implicit im2col (\"as run\" reads the images): {}",
+        if implicit.is_empty() {
+            "none here".to_string()
+        } else {
+            implicit.join(", ")
+        }
+    );
+    s
 }
 
 /// The tile unit's `tdpbf16ps` rate on registers only (four accumulators, no loads), in
@@ -174,7 +298,8 @@ pub fn report_with(per_case: Duration) -> String {
     s
 }
 
-/// [`report_with`] at 0.3 s per shape and path.
+/// [`report_with`] and [`conv_report`] at 0.3 s per shape and path.
 pub fn report() -> String {
-    report_with(Duration::from_millis(300))
+    let per_case = Duration::from_millis(300);
+    report_with(per_case) + "\n" + &conv_report(per_case)
 }

@@ -44,6 +44,7 @@ pub(super) use x86::*;
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
+    use super::super::conv::{Im2col, Window};
     use super::super::{Shape, Trans};
     use super::TILE;
     use std::arch::x86_64::*;
@@ -290,6 +291,118 @@ mod x86 {
                         }
                     }
                 }
+            }
+        }
+    }
+
+    /// 16 values of `x` from offset `o`; zero for `None` (a tap in the padding).
+    ///
+    /// # Safety
+    /// `x + o .. x + o + 16` must be readable when `o` is `Some`.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn load16(x: *const f32, o: Option<usize>) -> __m512 {
+        match o {
+            // SAFETY: readable by the contract.
+            Some(o) => unsafe { _mm512_loadu_ps(x.add(o)) },
+            None => _mm512_setzero_ps(),
+        }
+    }
+
+    /// The row tiles of the im2col rows `r0 .. r0 + 16` of `g` (zero past `m`) over the K
+    /// values (columns) `k0 .. k0 + kpass`: tile `kb` (K values `k0 + 32 kb ..`) at
+    /// `dst + kb * TILE`, read from the images `x`.
+    ///
+    /// # Safety
+    /// `g.c`, `k0` and `kpass` are multiples of 16 (so 16 consecutive columns lie in one tap),
+    /// `k0 + kpass <= g.width()`; `x` holds the images of `g`; `r0 < m <= g.rows()`; `dst` is
+    /// writable for `kpass.div_ceil(32)` tiles.
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    pub(crate) unsafe fn pack_col_a(
+        g: &Im2col,
+        x: &[f32],
+        m: usize,
+        r0: usize,
+        (k0, kpass): (usize, usize),
+        dst: *mut u16,
+    ) {
+        let rows = (m - r0).min(16);
+        let mut win = [Window::default(); 16];
+        for (i, w) in win.iter_mut().enumerate().take(rows) {
+            *w = g.window(r0 + i);
+        }
+        let xp = x.as_ptr();
+        for kb in 0..kpass.div_ceil(32) {
+            let lo = g.tap(k0 + 32 * kb);
+            let hi = (32 * kb + 16 < kpass).then(|| g.tap(k0 + 32 * kb + 16));
+            for (i, &w) in win.iter().enumerate() {
+                let v = if i < rows {
+                    // SAFETY: `at` gives the offset of 16 channels ch .. ch + 16 <= c (ch and
+                    // c multiples of 16) of one pixel of an image of `x`, inside `x`.
+                    unsafe {
+                        let l = load16(xp, g.at(w, lo));
+                        let h = match hi {
+                            Some(t) => load16(xp, g.at(w, t)),
+                            None => _mm512_setzero_ps(),
+                        };
+                        cvt(l, h)
+                    }
+                } else {
+                    _mm512_setzero_si512()
+                };
+                // SAFETY: row i < 16 of tile kb < kpass.div_ceil(32), inside `dst`.
+                unsafe { _mm512_storeu_si512(dst.add(kb * TILE + 32 * i).cast(), v) };
+            }
+        }
+    }
+
+    /// The pair tiles of the im2col rows `k0 .. k0 + kpass` of `g` as the K values of op(B)
+    /// (its `g.width()` columns as `n`): tile `(nb, kb)` (columns `16 nb ..`, rows
+    /// `k0 + 32 kb ..`) at `dst + (nb * kt + kb) * TILE`, `kt = kpass.div_ceil(32)`, zero past
+    /// the pass's rows; read from the images `x`.
+    ///
+    /// # Safety
+    /// `g.c` is a multiple of 16; `k0 + kpass <= g.rows()`; `x` holds the images of `g`;
+    /// `dst` is writable for `g.width() / 16 * kt` tiles.
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    pub(crate) unsafe fn pack_col_b(
+        g: &Im2col,
+        x: &[f32],
+        (k0, kpass): (usize, usize),
+        dst: *mut u16,
+    ) {
+        let (kt, nt) = (kpass.div_ceil(32), g.width() / 16);
+        let lo_idx = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
+        let hi_idx =
+            _mm512_setr_epi32(8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
+        let xp = x.as_ptr();
+        let mut win = [Window::default(); 32];
+        for kb in 0..kt {
+            let ks = (kpass - 32 * kb).min(32);
+            for (q, w) in win.iter_mut().enumerate().take(ks) {
+                *w = g.window(k0 + 32 * kb + q);
+            }
+            for nb in 0..nt {
+                let tap = g.tap(16 * nb);
+                let mut v = [_mm512_setzero_si512(); 16];
+                for (t, o) in v.iter_mut().enumerate().take(ks.div_ceil(2)) {
+                    // SAFETY: as in `pack_col_a`, `at` gives 16 channels of one pixel of `x`.
+                    let (r0, r1) = unsafe {
+                        (
+                            load16(xp, g.at(win[2 * t], tap)),
+                            if 2 * t + 1 < ks {
+                                load16(xp, g.at(win[2 * t + 1], tap))
+                            } else {
+                                _mm512_setzero_ps()
+                            },
+                        )
+                    };
+                    let l = _mm512_permutex2var_ps(r0, lo_idx, r1);
+                    let h = _mm512_permutex2var_ps(r0, hi_idx, r1);
+                    *o = cvt(l, h);
+                }
+                // SAFETY: tile nb * kt + kb < nt * kt of `dst`.
+                unsafe { store_tile(dst.add((nb * kt + kb) * TILE), &v) };
             }
         }
     }

@@ -40,10 +40,13 @@
 //! The bf16 paths round with round-to-nearest-even ([`to_bf16`]; NaN stays NaN) and sum in
 //! f32; the hardware treats bf16 subnormals as zero. Edges are padded with zeros, so every
 //! `m`, `n`, `k` works. Packing buffers are thread-local and reused, so a call allocates
-//! nothing once they have grown to the largest shape. [`bench`] times the paths.
+//! nothing once they have grown to the largest shape. [`bench`] times the paths. [`conv`] has
+//! the GEMMs of a convolution with its im2col matrix read from the images while the bf16 path
+//! packs it, instead of stored first.
 
 pub mod bench;
 mod bf16;
+pub mod conv;
 mod portable;
 
 #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
