@@ -15,9 +15,23 @@ use super::gemm::{gemm, Isa, Trans};
 pub(crate) fn repack(w: &[f32], (co, ci, taps): (usize, usize, usize), out: &mut Vec<f32>) {
     out.resize(co * taps * ci, 0.0);
     for o in 0..co {
-        for c in 0..ci {
-            for j in 0..taps {
-                out[(o * taps + j) * ci + c] = w[(o * ci + c) * taps + j];
+        let (src, dst) = (&w[o * ci * taps..], &mut out[o * taps * ci..]);
+        blocked_transpose(ci, taps, |c, j| dst[j * ci + c] = src[c * taps + j]);
+    }
+}
+
+/// Calls `f(r, c)` for every `r < rows`, `c < cols`, in 16 x 16 blocks, so that a transpose
+/// between two row-major matrices touches 16 cache lines of each at a time, not a line of
+/// one per element.
+#[inline]
+fn blocked_transpose(rows: usize, cols: usize, mut f: impl FnMut(usize, usize)) {
+    const B: usize = 16;
+    for r0 in (0..rows).step_by(B) {
+        for c0 in (0..cols).step_by(B) {
+            for r in r0..(r0 + B).min(rows) {
+                for c in c0..(c0 + B).min(cols) {
+                    f(r, c);
+                }
             }
         }
     }
@@ -40,14 +54,12 @@ pub(crate) fn unpack_add(dw: &[f32], (co, ci, taps): (usize, usize, usize), g: &
 /// the convolution of the output gradient with these, over `taps - 1 - pad` zeros.
 pub(crate) fn flip_transpose(w: &[f32], (co, ci, taps): (usize, usize, usize), out: &mut Vec<f32>) {
     out.resize(co * ci * taps, 0.0);
-    for o in 0..co {
-        for t in 0..taps {
-            let src = &w[(o * taps + t) * ci..(o * taps + t + 1) * ci];
-            let tf = taps - 1 - t;
-            for (i, &v) in src.iter().enumerate() {
-                out[(i * taps + tf) * co + o] = v;
-            }
-        }
+    for t in 0..taps {
+        let tf = taps - 1 - t;
+        // out[i][tf][o] = w[o][t][i]: a transpose of (co x ci) per tap
+        blocked_transpose(co, ci, |o, i| {
+            out[(i * taps + tf) * co + o] = w[(o * taps + t) * ci + i];
+        });
     }
 }
 
