@@ -291,12 +291,14 @@ fn max_pool_forward(
                 for iy in (2 * oy).saturating_sub(1)..(2 * oy + 2).min(h) {
                     for ix in (2 * ox).saturating_sub(1)..(2 * ox + 2).min(w) {
                         let s = ((bi * h + iy) * w + ix) * c;
-                        for ch in 0..c {
-                            let v = x[s + ch];
-                            if v > yr[ch] {
-                                yr[ch] = v;
-                                ir[ch] = (s + ch) as u32;
-                            }
+                        // selects, not branches, so that the loop vectorizes
+                        let xs = &x[s..s + c];
+                        for (ch, ((m, i), &v)) in
+                            yr.iter_mut().zip(ir.iter_mut()).zip(xs).enumerate()
+                        {
+                            let gt = v > *m;
+                            *m = if gt { v } else { *m };
+                            *i = if gt { (s + ch) as u32 } else { *i };
                         }
                     }
                 }
