@@ -73,21 +73,11 @@ impl GroupNorm {
         let mut rstd_c = vec![0f32; c];
         for bi in 0..b {
             let xs = &x[bi * t * c..(bi + 1) * t * c];
-            channel_sums(xs, c, &mut acc, &mut sum, |a, x, _| *a += x, &mean_c);
+            channel_sums(xs, &mut acc, &mut sum, None);
             for (mc, s) in mean_c.chunks_exact_mut(cg).zip(sum.chunks_exact(cg)) {
                 mc.fill((s.iter().sum::<f64>() / n) as f32);
             }
-            channel_sums(
-                xs,
-                c,
-                &mut acc,
-                &mut sum,
-                |a, x, m| {
-                    let d = x - m;
-                    *a += d * d
-                },
-                &mean_c,
-            );
+            channel_sums(xs, &mut acc, &mut sum, Some(&mean_c));
             let rs = &mut tape.rstd[bi * g..(bi + 1) * g];
             for ((r, s), rc) in rs
                 .iter_mut()
@@ -100,24 +90,7 @@ impl GroupNorm {
             }
             let xh = &mut tape.xhat[bi * t * c..(bi + 1) * t * c];
             let ys = &mut y[bi * t * c..(bi + 1) * t * c];
-            for ((row, hrow), yrow) in xs
-                .chunks_exact(c)
-                .zip(xh.chunks_exact_mut(c))
-                .zip(ys.chunks_exact_mut(c))
-            {
-                for (((((&x, h), y), &m), &r), (&w, &bb)) in row
-                    .iter()
-                    .zip(hrow.iter_mut())
-                    .zip(yrow.iter_mut())
-                    .zip(&mean_c)
-                    .zip(&rstd_c)
-                    .zip(w.iter().zip(bias))
-                {
-                    let v = (x - m) * r;
-                    *h = v;
-                    *y = v * w + bb;
-                }
-            }
+            kernels::normalize(xs, xh, ys, (&mean_c, &rstd_c), (w, bias));
         }
     }
 
@@ -149,15 +122,7 @@ impl GroupNorm {
             let (dys, xh) = (&dy[r.clone()], &tape.xhat[r.clone()]);
             s1.fill(0.0);
             s2.fill(0.0);
-            for (dyr, hr) in dys.chunks_exact(c).zip(xh.chunks_exact(c)) {
-                for ((((a1, a2), &d), &h), &w) in
-                    s1.iter_mut().zip(s2.iter_mut()).zip(dyr).zip(hr).zip(w)
-                {
-                    let d = d * w;
-                    *a1 += d;
-                    *a2 += d * h;
-                }
-            }
+            kernels::backward_sums(dys, xh, w, &mut s1, &mut s2);
             let rs = &tape.rstd[bi * gs..(bi + 1) * gs];
             for (gi, &r) in rs.iter().enumerate() {
                 let ch = gi * cg..(gi + 1) * cg;
@@ -168,6 +133,119 @@ impl GroupNorm {
                 rsc[ch].fill(r);
             }
             let dxs = &mut dx[r];
+            kernels::input_grad(dys, xh, w, (&m1c, &m2c, &rsc), dxs, acc);
+        }
+    }
+}
+
+/// Rows of f32 partial sums per channel before they are folded into f64.
+const BLOCK: usize = 64;
+
+/// `sum[ch]` = the sum over the rows of `xs` (rows of `c` channels) of `x` (`m` = `None`) or
+/// of `(x - m[ch])^2`, added up in f32 over blocks of [`BLOCK`] rows (`acc`, `c` values) and
+/// in f64 across blocks.
+fn channel_sums(xs: &[f32], acc: &mut [f32], sum: &mut [f64], m: Option<&[f32]>) {
+    let c = acc.len();
+    sum.fill(0.0);
+    for block in xs.chunks(BLOCK * c) {
+        acc.fill(0.0);
+        match m {
+            None => kernels::add_rows(block, acc),
+            Some(m) => kernels::add_square_deviations(block, m, acc),
+        }
+        for (s, &a) in sum.iter_mut().zip(acc.iter()) {
+            *s += a as f64;
+        }
+    }
+}
+
+/// The loops over rows of channels, compiled per vector width ([`vectorized`]).
+mod kernels {
+    use crate::engine::math::vectorized;
+
+    vectorized!(
+        /// `acc[ch] += x[ch]` for every row of `xs`.
+        add_rows(xs: &[f32], acc: &mut [f32]) {
+            for row in xs.chunks_exact(acc.len()) {
+                for (a, &x) in acc.iter_mut().zip(row) {
+                    *a += x;
+                }
+            }
+        }
+    );
+
+    vectorized!(
+        /// `acc[ch] += (x[ch] - m[ch])^2` for every row of `xs`.
+        add_square_deviations(xs: &[f32], m: &[f32], acc: &mut [f32]) {
+            for row in xs.chunks_exact(acc.len()) {
+                for ((a, &x), &m) in acc.iter_mut().zip(row).zip(m) {
+                    let d = x - m;
+                    *a += d * d;
+                }
+            }
+        }
+    );
+
+    vectorized!(
+        /// `xhat = (x - mean) * rstd`, `y = xhat * w + b`, per-channel statistics.
+        normalize(
+            xs: &[f32],
+            xh: &mut [f32],
+            ys: &mut [f32],
+            stats: (&[f32], &[f32]),
+            affine: (&[f32], &[f32])
+        ) {
+            let ((mean, rstd), (w, bias)) = (stats, affine);
+            let c = w.len();
+            for ((row, hrow), yrow) in xs
+                .chunks_exact(c)
+                .zip(xh.chunks_exact_mut(c))
+                .zip(ys.chunks_exact_mut(c))
+            {
+                for (((((&x, h), y), &m), &r), (&w, &bb)) in row
+                    .iter()
+                    .zip(hrow.iter_mut())
+                    .zip(yrow.iter_mut())
+                    .zip(mean)
+                    .zip(rstd)
+                    .zip(w.iter().zip(bias))
+                {
+                    let v = (x - m) * r;
+                    *h = v;
+                    *y = v * w + bb;
+                }
+            }
+        }
+    );
+
+    vectorized!(
+        /// `s1[ch] += dy w`, `s2[ch] += dy w xhat` over the rows.
+        backward_sums(dys: &[f32], xh: &[f32], w: &[f32], s1: &mut [f32], s2: &mut [f32]) {
+            let c = w.len();
+            for (dyr, hr) in dys.chunks_exact(c).zip(xh.chunks_exact(c)) {
+                for ((((a1, a2), &d), &h), &w) in
+                    s1.iter_mut().zip(s2.iter_mut()).zip(dyr).zip(hr).zip(w)
+                {
+                    let d = d * w;
+                    *a1 += d;
+                    *a2 += d * h;
+                }
+            }
+        }
+    );
+
+    vectorized!(
+        /// `dx (+)= rstd (dy w - m1 - xhat m2)`, per-channel `m1`, `m2`, `rstd`.
+        input_grad(
+            dys: &[f32],
+            xh: &[f32],
+            w: &[f32],
+            stats: (&[f32], &[f32], &[f32]),
+            dxs: &mut [f32],
+            acc: bool
+        ) {
+            let (m1c, m2c, rsc) = stats;
+            let c = w.len();
             for ((dyr, hr), dxr) in dys
                 .chunks_exact(c)
                 .zip(xh.chunks_exact(c))
@@ -177,8 +255,8 @@ impl GroupNorm {
                     .iter()
                     .zip(hr)
                     .zip(w)
-                    .zip(m1c.iter().zip(&m2c))
-                    .zip(&rsc)
+                    .zip(m1c.iter().zip(m2c))
+                    .zip(rsc)
                     .map(|((((&d, &h), &w), (&m1, &m2)), &r)| r * (d * w - m1 - h * m2));
                 if acc {
                     dxr.iter_mut().zip(vals).for_each(|(o, v)| *o += v);
@@ -187,32 +265,5 @@ impl GroupNorm {
                 }
             }
         }
-    }
-}
-
-/// Rows of f32 partial sums per channel before they are folded into f64.
-const BLOCK: usize = 64;
-
-/// `sum[ch]` = the sum over the rows of `xs` (rows of `c` channels) of `f(x, m[ch])`, added
-/// up in f32 over blocks of [`BLOCK`] rows (`acc`, `c` values) and in f64 across blocks.
-fn channel_sums(
-    xs: &[f32],
-    c: usize,
-    acc: &mut [f32],
-    sum: &mut [f64],
-    f: impl Fn(&mut f32, f32, f32),
-    m: &[f32],
-) {
-    sum.fill(0.0);
-    for block in xs.chunks(BLOCK * c) {
-        acc.fill(0.0);
-        for row in block.chunks_exact(c) {
-            for ((a, &x), &m) in acc.iter_mut().zip(row).zip(m) {
-                f(a, x, m);
-            }
-        }
-        for (s, &a) in sum.iter_mut().zip(acc.iter()) {
-            *s += a as f64;
-        }
-    }
+    );
 }

@@ -186,6 +186,45 @@ vectorized!(
 );
 
 vectorized!(
+    /// ReLU in place.
+    relu(x: &mut [f32]) {
+        for v in x.iter_mut() {
+            *v = v.max(0.0);
+        }
+    }
+);
+
+vectorized!(
+    /// `d *= (y > 0)`: the ReLU's backward given its output `y` (a select, not a branch).
+    relu_backward(d: &mut [f32], y: &[f32]) {
+        for (g, &v) in d.iter_mut().zip(y) {
+            *g = if v > 0.0 { *g } else { 0.0 };
+        }
+    }
+);
+
+vectorized!(
+    /// `a += b` element-wise.
+    add_in_place(a: &mut [f32], b: &[f32]) {
+        for (x, &y) in a.iter_mut().zip(b) {
+            *x += y;
+        }
+    }
+);
+
+vectorized!(
+    /// One tap of a max pooling: where `x[j] > m[j]`, `m[j] = x[j]` and `at[j] = first + j`
+    /// (selects, so that the loop vectorizes).
+    max_in_place(m: &mut [f32], at: &mut [u32], x: &[f32], first: u32) {
+        for (j, ((m, at), &v)) in m.iter_mut().zip(at.iter_mut()).zip(x).enumerate() {
+            let gt = v > *m;
+            *m = if gt { v } else { *m };
+            *at = if gt { first + j as u32 } else { *at };
+        }
+    }
+);
+
+vectorized!(
     /// `x = exp(x)` in place.
     exp_in_place(x: &mut [f32]) {
         for v in x.iter_mut() {

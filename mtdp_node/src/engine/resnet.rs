@@ -15,6 +15,7 @@
 use super::conv2d::{Conv2d, Conv2dScratch, Conv2dTape};
 use super::gemm::Isa;
 use super::group_norm::{GroupNorm, GroupNormTape};
+use super::math::{add_in_place, max_in_place, relu, relu_backward};
 use super::ops::Dense;
 use super::params::Layout;
 use crate::config::ObsSpec;
@@ -25,19 +26,6 @@ use crate::{Error, Result};
 /// GroupNorm(C / 16, C), as [`crate::vision::group_norm::GroupNorm::for_resnet`].
 fn resnet_norm(l: &Layout, prefix: &str, c: usize) -> Result<GroupNorm> {
     GroupNorm::new(l, prefix, c, c / 16)
-}
-
-/// `x = max(x, 0)` in place.
-fn relu(x: &mut [f32]) {
-    x.iter_mut().for_each(|v| *v = v.max(0.0));
-}
-
-/// `d *= (y > 0)`: the ReLU's backward given its output `y`.
-fn relu_backward(d: &mut [f32], y: &[f32]) {
-    // a select, not a branch, so that the loop vectorizes
-    d.iter_mut()
-        .zip(y)
-        .for_each(|(d, &y)| *d = if y > 0.0 { *d } else { 0.0 });
 }
 
 /// torchvision's BasicBlock: conv-GN-ReLU-conv-GN plus the identity (or a 1x1 conv + GN
@@ -152,9 +140,9 @@ impl Block {
                 conv.forward(isa, p, x, (n, h, w), z, &mut t.cd);
                 t.idn.resize(len, 0.0);
                 gn.forward(p, z, n, ho * wo, &mut t.idn, &mut t.gd);
-                t.out.iter_mut().zip(&t.idn).for_each(|(o, i)| *o += i);
+                add_in_place(&mut t.out, &t.idn);
             }
-            None => t.out.iter_mut().zip(x).for_each(|(o, i)| *o += i),
+            None => add_in_place(&mut t.out, &x[..len]),
         }
         relu(&mut t.out);
     }
@@ -291,15 +279,7 @@ fn max_pool_forward(
                 for iy in (2 * oy).saturating_sub(1)..(2 * oy + 2).min(h) {
                     for ix in (2 * ox).saturating_sub(1)..(2 * ox + 2).min(w) {
                         let s = ((bi * h + iy) * w + ix) * c;
-                        // selects, not branches, so that the loop vectorizes
-                        let xs = &x[s..s + c];
-                        for (ch, ((m, i), &v)) in
-                            yr.iter_mut().zip(ir.iter_mut()).zip(xs).enumerate()
-                        {
-                            let gt = v > *m;
-                            *m = if gt { v } else { *m };
-                            *i = if gt { (s + ch) as u32 } else { *i };
-                        }
+                        max_in_place(yr, ir, &x[s..s + c], s as u32);
                     }
                 }
             }
