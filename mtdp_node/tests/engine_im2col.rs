@@ -77,6 +77,29 @@ fn close(what: &str, got: &[f32], want: &[(f64, f64)]) {
     }
 }
 
+/// `(sum, sum of magnitudes)` for every `(i, j)` of an `ni x nj` result: `init[i][j]` (when
+/// given) plus `term(i, j, p)` over `p < np`.
+fn sums(
+    (ni, nj, np): (usize, usize, usize),
+    init: Option<&[f32]>,
+    term: impl Fn(usize, usize, usize) -> f64,
+) -> Vec<(f64, f64)> {
+    let mut out = Vec::with_capacity(ni * nj);
+    for i in 0..ni {
+        for j in 0..nj {
+            let c = init.map_or(0.0, |v| v[i * nj + j] as f64);
+            let (mut s, mut m) = (c, c.abs());
+            for p in 0..np {
+                let t = term(i, j, p);
+                s += t;
+                m += t.abs();
+            }
+            out.push((s, m));
+        }
+    }
+    out
+}
+
 /// Both GEMMs of `g` with `n_out` outputs on every path against the reference.
 fn check(g: &Im2col, n_out: usize, seed: u64) {
     let x: Vec<f32> = (0..g.input_len()).map(|i| val(seed, i)).collect();
@@ -104,22 +127,10 @@ fn check(g: &Im2col, n_out: usize, seed: u64) {
         // y (+)= col . w^T
         let y0: Vec<f32> = (0..rows * n_out).map(|i| val(seed + 4, i)).collect();
         for accumulate in [false, true] {
-            let mut want = vec![(0f64, 0f64); rows * n_out];
-            for r in 0..rows {
-                for j in 0..n_out {
-                    let (mut s, mut m) = if accumulate {
-                        (y0[r * n_out + j] as f64, (y0[r * n_out + j] as f64).abs())
-                    } else {
-                        (0.0, 0.0)
-                    };
-                    for p in 0..cw {
-                        let t = round(col[r * cw + p]) * round(w[j * cw + p]);
-                        s += t;
-                        m += t.abs();
-                    }
-                    want[r * n_out + j] = (s, m);
-                }
-            }
+            let init = accumulate.then_some(&y0[..]);
+            let want = sums((rows, n_out, cw), init, |r, j, p| {
+                round(col[r * cw + p]) * round(w[j * cw + p])
+            });
             let mut y = if accumulate {
                 y0.clone()
             } else {
@@ -134,22 +145,10 @@ fn check(g: &Im2col, n_out: usize, seed: u64) {
         }
         // dw (+)= dy^T . col
         for accumulate in [false, true] {
-            let mut want = vec![(0f64, 0f64); n_out * cw];
-            for j in 0..n_out {
-                for p in 0..cw {
-                    let (mut s, mut m) = if accumulate {
-                        (dw0[j * cw + p] as f64, (dw0[j * cw + p] as f64).abs())
-                    } else {
-                        (0.0, 0.0)
-                    };
-                    for r in 0..rows {
-                        let t = round(dy[r * n_out + j]) * round(col[r * cw + p]);
-                        s += t;
-                        m += t.abs();
-                    }
-                    want[j * cw + p] = (s, m);
-                }
-            }
+            let init = accumulate.then_some(&dw0[..]);
+            let want = sums((n_out, cw, rows), init, |j, p, r| {
+                round(dy[r * n_out + j]) * round(col[r * cw + p])
+            });
             let mut dw = if accumulate {
                 dw0.clone()
             } else {
